@@ -1,0 +1,72 @@
+"""The ``jaxsusp`` console script.
+
+Sub-commands are plugins registered under the entry-point group ``jaxsusp.commands``
+(see pyproject.toml): each is a function ``register(subparsers)`` that adds a parser and sets
+``func`` to a callable ``func(args) -> int``.  That keeps the core free of imports from the
+``search`` package while one console script serves both.
+
+Errors in input (:class:`~jaxsusp.errors.InputError`, or a malformed command line) print one
+line on stderr and exit with status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from importlib.metadata import entry_points
+
+from .errors import InputError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors and exit status 2."""
+
+    def error(self, message: str):  # noqa: D102 - argparse API
+        raise InputError(f"{self.prog}: {message}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="jaxsusp", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
+    sub.required = True
+    for ep in sorted(entry_points(group="jaxsusp.commands"), key=lambda e: e.name):
+        ep.load()(sub)
+    return parser
+
+
+def emit(result: dict, as_json: bool, text: str | None = None) -> None:
+    """Print ``result`` as one JSON object, or ``text`` (default: key = value lines)."""
+    if as_json:
+        print(json.dumps(result, allow_nan=False, default=_jsonable))
+    else:
+        print(text if text is not None else "\n".join(f"{k} = {v}" for k, v in result.items()))
+
+
+def _jsonable(v):
+    try:
+        import numpy as np
+
+        if isinstance(v, np.generic):
+            return v.item()
+        if isinstance(v, np.ndarray):
+            return v.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return int(args.func(args) or 0)
+    except InputError as e:
+        print(f"jaxsusp: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("jaxsusp: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""Controllers: data (an ``eqx.Module``) plus a pure function of the state.
+
+Two kinds of actuation share one simulator:
+
+* *ideal force* baselines (:class:`Passive`, :class:`Skyhook`) apply a force directly between
+  the masses; the actuator states x5, x6 stay at zero.
+* :class:`FuzzyPDC` commands the servo-valve voltage through the saturation (7); the force is
+  the hydraulic state x5.
+
+``FuzzyPDC.K`` batches: a stack of gains of shape ``(N, 2, 6)`` goes through ``jax.vmap``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .errors import InputError
+from .model import membership, nonlinearity
+from .params import PlantParams
+
+
+class Passive(eqx.Module):
+    """No actuator: F_a ≡ 0."""
+
+    hydraulic: ClassVar[bool] = False
+
+    def force(self, p: PlantParams, x: Float[Array, "6"]) -> Float[Array, ""]:
+        return 0.0 * x[2]
+
+
+class Skyhook(eqx.Module):
+    """Passive plus an ideal skyhook force F_a = −c_sky·ż_s (c_sky from the plant, ``csky``)."""
+
+    hydraulic: ClassVar[bool] = False
+
+    def force(self, p: PlantParams, x: Float[Array, "6"]) -> Float[Array, ""]:
+        return -p.csky * x[2]
+
+
+class FuzzyPDC(eqx.Module):
+    """PDC fuzzy state feedback (9): u = (h1·K1 + h2·K2)·x [V], before saturation.
+
+    ``K`` has shape ``(2, 6)``: rows K1 (vertex f_min) and K2 (vertex f_max), state order of
+    SPEC §1.
+    """
+
+    K: Float[Array, "2 6"]
+    hydraulic: ClassVar[bool] = True
+
+    def voltage(self, p: PlantParams, x: Float[Array, "6"]) -> Float[Array, ""]:
+        h1 = membership(p, nonlinearity(p, x[4], x[5]))
+        return (h1 * self.K[0] + (1.0 - h1) * self.K[1]) @ x
+
+    def __repr__(self) -> str:
+        K = np.asarray(self.K)
+        if K.ndim != 2:
+            return f"FuzzyPDC(K: array{K.shape})"
+        rows = ["[" + ", ".join(f"{v:.6g}" for v in r) + "]" for r in K]
+        return f"FuzzyPDC(K1={rows[0]}, K2={rows[1]})"
+
+
+#: Published gains of Du & Zhang, (24), (26) and (27), with the (ε, ρ_p) they were designed at.
+PRESETS: dict[str, dict] = {
+    "paper24": {
+        "eps": 0.516,
+        "rho": 3.98e-5,
+        "K1": [702.2128, 318.4156, 91.0434, -84.6707, -0.0426, -2.1854e4],
+        "K2": [746.8704, 335.1144, 86.4629, -79.7999, -0.0453, -2.3622e4],
+    },
+    "paper26": {
+        "eps": 0.9,
+        "rho": 1e-5,
+        "K1": [2249.0975, 2461.8372, -618.7120, -51.7475, -0.7287, -7.1856e4],
+        "K2": [2285.6666, 2513.4587, -651.1889, -31.1786, -0.7414, -8.0378e4],
+    },
+    "paper27": {
+        "eps": 0.1,
+        "rho": 1e-5,
+        "K1": [6379.0068, 5337.0005, 671.4731, -437.4303, -0.3854, -1.5696e5],
+        "K2": [6594.7211, 5510.5861, 667.1314, -425.3791, -0.3985, -1.6503e5],
+    },
+}
+
+
+def gains_array(K1, K2) -> np.ndarray:
+    """Validate two gain rows and return them as a ``(2, 6)`` float64 array."""
+    out = []
+    for name, row in (("K1", K1), ("K2", K2)):
+        if not isinstance(row, (list, tuple, np.ndarray)) or len(row) != 6:
+            raise InputError(f"gains {name} must be a list of 6 numbers, got {row!r}")
+        vals = []
+        for v in row:
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise InputError(f"gains {name} must hold numbers only, got {v!r}")
+            if not math.isfinite(float(v)):
+                raise InputError(f"gains {name} must be finite, got {v!r}")
+            vals.append(float(v))
+        out.append(vals)
+    return np.array(out, dtype=float)
+
+
+def load_gains(spec: str) -> np.ndarray:
+    """Gains ``(2, 6)`` from a preset name (``paper24|paper26|paper27``) or a JSON gains file.
+
+    A gains file is ``{"K1": [6 numbers], "K2": [6 numbers]}`` (extra keys are ignored).
+    Raises :class:`InputError` for an unknown name, a missing or malformed file.
+    """
+    if spec in PRESETS:
+        return gains_array(PRESETS[spec]["K1"], PRESETS[spec]["K2"])
+    path = Path(spec)
+    if not path.suffix == ".json" and not path.exists():
+        raise InputError(
+            f"unknown gains {spec!r}: use {', '.join(PRESETS)} or a JSON gains file"
+        )
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"gains file {spec} does not exist") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"gains file {spec} cannot be read: {e}") from None
+    except json.JSONDecodeError as e:
+        raise InputError(f"gains file {spec} is not valid JSON: {e.msg} at line {e.lineno}") from None
+    if not isinstance(data, dict) or "K1" not in data or "K2" not in data:
+        raise InputError(f"gains file {spec} must be a JSON object with keys K1 and K2")
+    return gains_array(data["K1"], data["K2"])
+
+
+def gains_json(K: np.ndarray, **extra) -> dict:
+    """A gains-file dict ``{"K1": [...], "K2": [...], **extra}`` from a ``(2, 6)`` array."""
+    K = np.asarray(K, dtype=float)
+    return {"K1": K[0].tolist(), "K2": K[1].tolist(), **extra}
+
+
+def make_controller(kind: str, gains: str | np.ndarray | None = None):
+    """Controller by CLI name: ``passive``, ``skyhook`` or ``fuzzy`` (default gains paper24)."""
+    if kind == "passive":
+        return Passive()
+    if kind == "skyhook":
+        return Skyhook()
+    if kind == "fuzzy":
+        K = load_gains(gains or "paper24") if not isinstance(gains, np.ndarray) else gains
+        return FuzzyPDC(jnp.asarray(K))
+    raise InputError(f"unknown controller {kind!r}: use passive, skyhook or fuzzy")

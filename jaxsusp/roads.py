@@ -1,0 +1,140 @@
+"""Road inputs as pure JAX functions of time.
+
+Every road is one :class:`Road` pytree: a sum of sinusoids plus an optional half-cosine bump,
+
+    z_r(t) = Σ_k a_k [sin(2π f_k t + φ_k) − sin φ_k] + bump(t)            [m]
+    w(t)   = ż_r(t), its exact derivative                                [m/s]
+
+so that different roads with the same number of components stack into one pytree and batch
+with ``jax.vmap`` (:func:`stack_roads` pads with zero-amplitude components).  Roads start at
+z_r(0) = 0, matching x(0) = 0.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .errors import InputError
+
+
+class Road(eqx.Module):
+    """Sum of sinusoids (amplitude [m], frequency [Hz], phase [rad]) plus a bump."""
+
+    amp: Float[Array, " M"]
+    freq: Float[Array, " M"]
+    phase: Float[Array, " M"]
+    bump_height: float = 0.0  #: [m]
+    bump_duration: float = 1.0  #: time to cross the bump, length / speed [s]
+    bump_start: float = 0.0  #: [s]
+
+    def __repr__(self) -> str:
+        return (
+            f"Road({np.asarray(self.amp).shape[-1]} sinusoids, "
+            f"bump {float(np.max(self.bump_height)):.3g} m)"
+        )
+
+
+def road_input(road: Road, t) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """(z_r, w) at time ``t`` [s]: road displacement [m] and its exact derivative [m/s]."""
+    arg = 2.0 * jnp.pi * road.freq * t + road.phase
+    zr = jnp.sum(road.amp * (jnp.sin(arg) - jnp.sin(road.phase)))
+    w = jnp.sum(road.amp * 2.0 * jnp.pi * road.freq * jnp.cos(arg))
+    s = (t - road.bump_start) / road.bump_duration
+    on = (s >= 0.0) & (s <= 1.0)
+    half = 0.5 * road.bump_height
+    zr = zr + jnp.where(on, half * (1.0 - jnp.cos(2.0 * jnp.pi * s)), 0.0)
+    w = w + jnp.where(on, half * 2.0 * jnp.pi / road.bump_duration * jnp.sin(2.0 * jnp.pi * s), 0.0)
+    return zr, w
+
+
+def paper_road() -> Road:
+    """Road (25): z_r = 0.0254 sin 2πt + 0.005 sin 10.5πt + 0.001 sin 21.5πt [m]."""
+    return Road(
+        amp=jnp.array([0.0254, 0.005, 0.001]),
+        freq=jnp.array([1.0, 5.25, 10.75]),
+        phase=jnp.zeros(3),
+    )
+
+
+#: ISO 8608 displacement PSD G_d(n0) at n0 = 0.1 cycles/m, class means [m³].
+ISO8608_GD0: dict[str, float] = {c: 16e-6 * 4**i for i, c in enumerate("ABCDEFGH")}
+
+
+def iso8608_road(
+    road_class: str = "C",
+    speed: float = 20.0,
+    seed: int = 0,
+    n_components: int = 200,
+    band: tuple[float, float] = (0.011, 2.83),
+) -> Road:
+    """Random road of ISO 8608 class A–H at ``speed`` [m/s], by harmonic superposition.
+
+    Spatial frequencies n_k [cycles/m] are the midpoints of ``n_components`` equal bins of
+    ``band``; amplitudes a_k = sqrt(2·G_d(n_k)·Δn) with G_d(n) = G_d(n0)·(n/n0)⁻², waviness 2,
+    n0 = 0.1; phases uniform on [0, 2π) from ``numpy.random.default_rng(seed)``.  Time
+    frequencies are f_k = n_k·speed.  The same (class, speed, seed) gives the same road.
+    """
+    c = str(road_class).upper()
+    if c not in ISO8608_GD0:
+        raise InputError(f"unknown ISO 8608 class {road_class!r}: use one of A..H")
+    if not (np.isfinite(speed) and speed > 0):
+        raise InputError(f"vehicle speed must be a positive number [m/s], got {speed}")
+    if int(n_components) < 1:
+        raise InputError("n_components must be >= 1")
+    lo, hi = band
+    dn = (hi - lo) / n_components
+    n = lo + dn * (np.arange(n_components) + 0.5)
+    gd = ISO8608_GD0[c] * (n / 0.1) ** -2.0
+    phase = np.random.default_rng(seed).uniform(0.0, 2.0 * np.pi, n_components)
+    return Road(
+        amp=jnp.asarray(np.sqrt(2.0 * gd * dn)),
+        freq=jnp.asarray(n * speed),
+        phase=jnp.asarray(phase),
+    )
+
+
+def bump_road(height: float = 0.05, length: float = 2.0, speed: float = 10.0, start: float = 0.5) -> Road:
+    """A single half-cosine bump of ``height`` [m] and ``length`` [m] met at ``start`` [s]."""
+    for name, v in (("height", height), ("length", length), ("speed", speed)):
+        if not (np.isfinite(v) and v > 0):
+            raise InputError(f"bump {name} must be a positive number, got {v}")
+    if not (np.isfinite(start) and start >= 0):
+        raise InputError(f"bump start must be >= 0 s, got {start}")
+    return Road(
+        amp=jnp.zeros(1), freq=jnp.zeros(1), phase=jnp.zeros(1),
+        bump_height=float(height), bump_duration=float(length / speed), bump_start=float(start),
+    )
+
+
+def make_road(name: str, seed: int = 0, speed: float = 20.0) -> Road:
+    """Road by CLI name: ``paper``, ``iso-A`` … ``iso-H`` (at ``speed``, ``seed``) or ``bump``."""
+    if name == "paper":
+        return paper_road()
+    if name == "bump":
+        return bump_road()
+    if name.lower().startswith("iso-") and len(name) == 5:
+        return iso8608_road(name[-1], speed=speed, seed=seed)
+    raise InputError(f"unknown road {name!r}: use paper, iso-A..iso-H or bump")
+
+
+def stack_roads(roads: list[Road]) -> Road:
+    """Stack roads into one pytree with leading axis R, padding components with zeros."""
+    if not roads:
+        raise InputError("stack_roads needs at least one road")
+    m = max(int(np.asarray(r.amp).shape[-1]) for r in roads)
+
+    def pad(r: Road) -> Road:
+        k = m - int(np.asarray(r.amp).shape[-1])
+        z = jnp.zeros(k)
+        return eqx.tree_at(
+            lambda q: (q.amp, q.freq, q.phase),
+            r,
+            (jnp.concatenate([r.amp, z]), jnp.concatenate([r.freq, z]), jnp.concatenate([r.phase, z])),
+        )
+
+    padded = [pad(r) for r in roads]
+    return jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x, dtype=float) for x in v]), *padded)

@@ -1,0 +1,164 @@
+"""Simulation: one run, and batches of gain sets (× roads × plants) on the JAX device.
+
+The fixed-step path integrates with RK4 at ``dt / substeps``, the substep count chosen per
+gain set from the closed-loop spectra (:mod:`jaxsusp.stepsize`), and accumulates metrics on
+the sample grid t_k = k·dt.  A batch is split into groups of equal substep count, each group
+one ``jit(vmap(...))`` call padded to a bucket size so that a genetic algorithm's varying
+group sizes reuse compiled code.  Members too stiff for :data:`~jaxsusp.stepsize.MAX_SUBSTEPS`
+or with non-finite gains are not integrated; they come back flagged, metrics NaN.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .controllers import FuzzyPDC, Passive, Skyhook
+from .dynamics import observe, step, system
+from .errors import InputError
+from .metrics import FLAG_TOO_STIFF, Metrics, Sample, accumulate, finalize, init_accumulator
+from .params import PlantParams
+from .roads import Road
+from .stepsize import substeps_for
+
+DEFAULT_DT = 1e-3  #: sample interval of metrics and trajectories [s]
+
+
+class Trajectory(NamedTuple):
+    """Time histories on the sample grid (leading axis: time)."""
+
+    t: Float[Array, " T"]
+    x: Float[Array, "T 6"]
+    sample: Sample
+
+
+def _check_horizon(duration: float, dt: float) -> int:
+    if not (np.isfinite(duration) and duration > 0):
+        raise InputError(f"duration must be a positive number of seconds, got {duration}")
+    if not (np.isfinite(dt) and 0 < dt <= duration):
+        raise InputError(f"dt must be in (0, duration], got {dt}")
+    return int(round(duration / dt))
+
+
+@partial(jax.jit, static_argnames=("n_steps", "substeps", "record"))
+def _run(p: PlantParams, ctrl, road: Road, dt, n_steps: int, substeps: int, record: bool):
+    """One run from x(0) = 0: (Metrics, Trajectory or None).  Pure; vmap from outside."""
+    sys = system(p)
+    h = dt / substeps
+
+    def sample_interval(carry, k):
+        x, acc = carry
+        t0 = k * dt
+        x = jax.lax.fori_loop(0, substeps, lambda j, x: step(sys, ctrl, road, x, t0 + j * h, h), x, unroll=min(substeps, 8))
+        s = observe(sys, ctrl, road, x, t0 + dt)
+        return (x, accumulate(acc, s)), ((x, s) if record else None)
+
+    x0 = jnp.zeros(6)
+    (_, acc), ys = jax.lax.scan(sample_interval, (x0, init_accumulator()), jnp.arange(n_steps))
+    metrics = finalize(acc, n_steps)
+    if not record:
+        return metrics, None
+    t = dt * jnp.arange(1, n_steps + 1)
+    return metrics, Trajectory(t, ys[0], ys[1])
+
+
+def substeps_of(p: PlantParams, ctrl, dt: float) -> int:
+    """Substep count for one controller (1 for the ideal-force baselines, 0 if too stiff)."""
+    if not ctrl.hydraulic:
+        return 1
+    return int(substeps_for(p, np.asarray(ctrl.K)[None], dt)[0])
+
+
+def simulate(
+    p: PlantParams,
+    ctrl: Passive | Skyhook | FuzzyPDC,
+    road: Road,
+    duration: float = 5.0,
+    dt: float = DEFAULT_DT,
+    record: bool = False,
+    substeps: int | None = None,
+) -> tuple[Metrics, Trajectory | None]:
+    """Simulate one controller on one road from x(0) = 0.
+
+    Returns scalar :class:`Metrics` and, with ``record=True``, the :class:`Trajectory` on the
+    grid t_k = k·dt.  ``substeps`` overrides the automatic choice.  A too-stiff design is not
+    integrated: its metrics are NaN with ``FLAG_TOO_STIFF``.
+    """
+    n = _check_horizon(duration, dt)
+    sub = substeps_of(p, ctrl, dt) if substeps is None else int(substeps)
+    if sub <= 0:
+        return _stiff_metrics(()), None
+    return _run(p, ctrl, road, dt, n, sub, record)
+
+
+def _stiff_metrics(shape) -> Metrics:
+    nan = np.full(shape, np.nan)
+    return Metrics(*([nan] * 14), valid=np.zeros(shape, bool), flags=np.full(shape, FLAG_TOO_STIFF))
+
+
+def _bucket(n: int) -> int:
+    """Padded group size: powers of two up to 256, then multiples of 256."""
+    return 1 << (n - 1).bit_length() if n <= 256 else -(-n // 256) * 256
+
+
+@partial(jax.jit, static_argnames=("n_steps", "substeps", "road_batched", "plant_batched"))
+def _run_gains(p, K, road, dt, n_steps, substeps, road_batched, plant_batched) -> Metrics:
+    def one(p, K, road):
+        return _run(p, FuzzyPDC(K), road, dt, n_steps, substeps, False)[0]
+
+    fn = jax.vmap(one, in_axes=(None, 0, None))
+    if road_batched:
+        fn = jax.vmap(fn, in_axes=(None, None, 0))
+    if plant_batched:
+        fn = jax.vmap(fn, in_axes=(0, None, None))
+    return fn(p, K, road)
+
+
+def _leading(tree) -> int | None:
+    leaves = [np.shape(v) for v in jax.tree_util.tree_leaves(tree)]
+    return leaves[0][0] if leaves and len(leaves[0]) else None
+
+
+def simulate_batch(
+    p: PlantParams,
+    K: Float[Array, "N 2 6"],
+    road: Road,
+    duration: float = 5.0,
+    dt: float = DEFAULT_DT,
+    road_batched: bool = False,
+    plant_batched: bool = False,
+) -> Metrics:
+    """Metrics of N PDC gain sets, optionally over R stacked roads and P stacked plants.
+
+    ``K``: ``(N, 2, 6)``.  With ``road_batched`` the road's leaves carry a leading axis R
+    (:func:`jaxsusp.roads.stack_roads`); with ``plant_batched`` the plant's carry P
+    (:func:`jaxsusp.params.stack_params`).  The result's arrays have shape ``([P,] [R,] N)``
+    as numpy.  One member that diverges is flagged in its own entry; the others are unaffected.
+    """
+    K = np.asarray(K, dtype=float)
+    if K.ndim != 3 or K.shape[1:] != (2, 6):
+        raise InputError(f"gains must have shape (N, 2, 6), got {K.shape}")
+    n = _check_horizon(duration, dt)
+    plants = (
+        [jax.tree_util.tree_map(lambda v, i=i: v[i], p) for i in range(_leading(p))]
+        if plant_batched else [p]
+    )
+    per_plant = np.array([substeps_for(q, K, dt) for q in plants])
+    # The stiffest plant sets the step; a member too stiff on any plant is too stiff.
+    sub = np.where(per_plant.min(axis=0) == 0, 0, per_plant.max(axis=0))
+    lead = (_leading(p),) if plant_batched else ()
+    lead += (_leading(road),) if road_batched else ()
+    out = _stiff_metrics(lead + (K.shape[0],))
+    out = [np.array(v, dtype=float if i < 14 else v.dtype) for i, v in enumerate(out)]
+    for s in np.unique(sub[sub > 0]):
+        idx = np.flatnonzero(sub == s)
+        padded = np.concatenate([idx, np.full(_bucket(idx.size) - idx.size, idx[0])])
+        m = _run_gains(p, jnp.asarray(K[padded]), road, dt, n, int(s), road_batched, plant_batched)
+        for field, arr in zip(out, m):
+            field[..., idx] = np.asarray(arr)[..., : idx.size]
+    return Metrics(*out)

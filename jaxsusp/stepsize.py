@@ -1,0 +1,86 @@
+"""Step-size choice for the fixed-step RK4 path, from the closed-loop spectra.
+
+The trap of this plant: the spool loop makes the closed loop stiff (eigenvalues near −5e3 s⁻¹
+for paper24, −5e4 for paper27, −1e7 for gains a search may propose).  An RK4 step is stable
+for an eigenvalue λ when h·λ lies inside the RK4 stability region; we take the largest such h
+over the unsaturated closed loops A(f) + B2·K_h(f), f across [f_min, f_max] (memberships
+matching), and over the open loop A(f) (the saturated case), times a safety factor.
+The base sample interval ``dt`` is then split into a power-of-two number of substeps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .model import input_matrix, membership, state_matrix
+from .params import PlantParams
+
+#: Largest substep count the fixed-step path accepts; stiffer designs are flagged.
+MAX_SUBSTEPS = 1024
+#: Fraction of the RK4 stability limit actually used.
+SAFETY = 0.5
+#: |h·λ| allowed for an eigenvalue with Re λ ≥ 0 (the true solution grows; resolve it).
+_UNSTABLE_HLAMBDA = 0.2
+
+
+def _rk4_ray_limits(n_angles: int = 721) -> tuple[np.ndarray, np.ndarray]:
+    """r*(θ): distance from 0 to the RK4 stability boundary along direction e^{iθ}, θ ∈ [π/2, π]."""
+    theta = np.linspace(np.pi / 2, np.pi, n_angles)
+    r = np.linspace(0.0, 3.0, 30001)[1:]
+    z = r[None, :] * np.exp(1j * theta)[:, None]
+    amp = np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)
+    outside = amp > 1.0 + 1e-12
+    first = np.where(outside.any(axis=1), outside.argmax(axis=1), r.size - 1)
+    return theta, r[np.maximum(first - 1, 0)]
+
+
+_THETA, _RSTAR = _rk4_ray_limits()
+# Along the imaginary axis itself the region's edge is at 2√2; the table's first entry can
+# be 0 because |R(iy)| exceeds 1 by rounding only; use the analytic value there.
+_RSTAR[0] = 2.0 * np.sqrt(2.0)
+
+
+def rk4_max_step(eigenvalues: np.ndarray) -> np.ndarray:
+    """Largest stable RK4 step [s] for each set of eigenvalues (last axis), no safety factor."""
+    lam = np.asarray(eigenvalues, dtype=complex)
+    mag = np.abs(lam)
+    stable = lam.real < 0
+    theta = np.abs(np.angle(lam))
+    rstar = np.interp(np.clip(theta, np.pi / 2, np.pi), _THETA, _RSTAR)
+    limit = np.where(stable, rstar, _UNSTABLE_HLAMBDA)
+    with np.errstate(divide="ignore"):
+        h = np.where(mag > 0, limit / np.where(mag > 0, mag, 1.0), np.inf)
+    return h.min(axis=-1)
+
+
+def closed_loop_eigenvalues(p: PlantParams, K: np.ndarray, n_f: int = 3) -> np.ndarray:
+    """Eigenvalues of A(f) + B2·K_h(f) and of A(f), f on ``n_f`` points of [f_min, f_max].
+
+    ``K`` has shape ``(..., 2, 6)``; the result has shape ``(..., 2·n_f·6)``.
+    """
+    K = np.asarray(K, dtype=float)
+    B2 = np.asarray(input_matrix(p))
+    mats = []
+    for f in np.linspace(float(p.fmin), float(p.fmax), n_f):
+        A = np.asarray(state_matrix(p, f))
+        h1 = float(membership(p, f))
+        Kh = h1 * K[..., 0, :] + (1.0 - h1) * K[..., 1, :]
+        mats.append(A + B2 * Kh[..., None, :])
+        mats.append(np.broadcast_to(A, K.shape[:-2] + (6, 6)))
+    return np.concatenate([np.linalg.eigvals(m) for m in mats], axis=-1)
+
+
+def substeps_for(p: PlantParams, K: np.ndarray, dt: float, safety: float = SAFETY) -> np.ndarray:
+    """Power-of-two substeps per sample interval ``dt`` for each gain set; 0 means too stiff.
+
+    ``K``: ``(N, 2, 6)``.  Non-finite gains give 0 as well.
+    """
+    K = np.asarray(K, dtype=float)
+    finite = np.all(np.isfinite(K), axis=(-2, -1))
+    Ks = np.where(finite[..., None, None], K, 0.0)
+    h = safety * rk4_max_step(closed_loop_eigenvalues(p, Ks))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        need = np.ceil(np.log2(np.maximum(dt / h, 1.0)))
+    n = np.where(np.isfinite(need), 2.0 ** np.minimum(need, 62), np.inf)
+    ok = finite & (n <= MAX_SUBSTEPS)
+    return np.where(ok, n, 0).astype(int)
