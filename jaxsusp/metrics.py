@@ -12,17 +12,23 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import InputError
+
+DEFAULT_DT = 1e-3  #: sample interval of metrics and trajectories [s]
+
 #: Flag bits of :attr:`Metrics.flags`; any set bit makes a run invalid.
 FLAG_NONFINITE = 1  #: a state or output became NaN or infinite
 FLAG_SQRT_DOMAIN = 2  #: |F_a| reached P_s·A_s: the square root of (4) is not real
-FLAG_TOO_STIFF = 4  #: the closed loop needs a step below the simulator's limit; not integrated
-FLAG_UNSTABLE_STEP = 8  #: reserved for integrators that detect a step failure
+FLAG_TOO_STIFF = 4  #: too stiff for the fixed-step path and the implicit fallback was off
+FLAG_STEP_FAILURE = 8  #: the adaptive (diffrax) integrator failed, e.g. ran out of steps
+FLAG_UNSTABLE = 16  #: an unsaturated closed loop A(f) + B2·K_h(f) has an eigenvalue with Re ≥ 0
 
 FLAG_TEXT = {
     FLAG_NONFINITE: "non-finite state (diverged)",
     FLAG_SQRT_DOMAIN: "|F_a| reached Ps*As: model (4) invalid",
-    FLAG_TOO_STIFF: "closed loop too stiff for the step limit: not simulated",
-    FLAG_UNSTABLE_STEP: "integrator step failure",
+    FLAG_TOO_STIFF: "closed loop too stiff for the fixed-step path: not simulated",
+    FLAG_STEP_FAILURE: "adaptive integrator failed (max steps or step-size collapse)",
+    FLAG_UNSTABLE: "closed loop unstable at a T-S operating point: not simulated",
 }
 
 #: Metric names in report order (SPEC §4 plus the observed range of f and h1).
@@ -164,6 +170,15 @@ def finalize(acc: Accumulator, n: int, extra_flags=0) -> Metrics:
         valid=flags == 0,
         flags=flags,
     )
+
+
+def check_horizon(duration: float, dt: float) -> int:
+    """Number of samples n = duration/dt; :class:`InputError` unless 0 < dt <= duration."""
+    if not (np.isfinite(duration) and duration > 0):
+        raise InputError(f"duration must be a positive number of seconds, got {duration}")
+    if not (np.isfinite(dt) and 0 < dt <= duration):
+        raise InputError(f"dt must be in (0, duration], got {dt}")
+    return int(round(duration / dt))
 
 
 def flag_reason(flags: int) -> str:

@@ -2,10 +2,12 @@
 
 The fixed-step path integrates with RK4 at ``dt / substeps``, the substep count chosen per
 gain set from the closed-loop spectra (:mod:`jaxsusp.stepsize`), and accumulates metrics on
-the sample grid t_k = k·dt.  A batch is split into groups of equal substep count, each group
-one ``jit(vmap(...))`` call padded to a bucket size so that a genetic algorithm's varying
-group sizes reuse compiled code.  Members too stiff for :data:`~jaxsusp.stepsize.MAX_SUBSTEPS`
-or with non-finite gains are not integrated; they come back flagged, metrics NaN.
+the sample grid t_k = k·dt.  Gain sets too stiff for :data:`~jaxsusp.stepsize.MAX_SUBSTEPS`
+go to diffrax's implicit Kvaerno5 (:mod:`jaxsusp.simulate_diffrax`), or come back flagged
+with ``stiff="flag"``.  A batch is split into groups of equal substep count, each group one
+``jit(vmap(...))`` call, padded to a bucket size so that a genetic algorithm's varying group
+sizes reuse compiled code, and sharded over the local devices (on a CPU, one XLA host device
+per core: see :mod:`jaxsusp`).
 """
 
 from __future__ import annotations
@@ -16,18 +18,20 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, Float
 
 from .controllers import FuzzyPDC, Passive, Skyhook
 from .dynamics import observe, step, system
 from .errors import InputError
-from .metrics import FLAG_TOO_STIFF, Metrics, Sample, accumulate, finalize, init_accumulator
+from .metrics import (
+    DEFAULT_DT, FLAG_NONFINITE, FLAG_TOO_STIFF, FLAG_UNSTABLE, Metrics, Sample, accumulate, check_horizon,
+    finalize, init_accumulator,
+)
 from .params import PlantParams
 from .roads import Road
+from .simulate_diffrax import run_adaptive
 from .stepsize import substeps_for
-
-DEFAULT_DT = 1e-3  #: sample interval of metrics and trajectories [s]
-
 
 class Trajectory(NamedTuple):
     """Time histories on the sample grid (leading axis: time)."""
@@ -35,14 +39,6 @@ class Trajectory(NamedTuple):
     t: Float[Array, " T"]
     x: Float[Array, "T 6"]
     sample: Sample
-
-
-def _check_horizon(duration: float, dt: float) -> int:
-    if not (np.isfinite(duration) and duration > 0):
-        raise InputError(f"duration must be a positive number of seconds, got {duration}")
-    if not (np.isfinite(dt) and 0 < dt <= duration):
-        raise InputError(f"dt must be in (0, duration], got {dt}")
-    return int(round(duration / dt))
 
 
 @partial(jax.jit, static_argnames=("n_steps", "substeps", "record"))
@@ -68,7 +64,7 @@ def _run(p: PlantParams, ctrl, road: Road, dt, n_steps: int, substeps: int, reco
 
 
 def substeps_of(p: PlantParams, ctrl, dt: float) -> int:
-    """Substep count for one controller (1 for the ideal-force baselines, 0 if too stiff)."""
+    """Substeps for one controller: 1 for the ideal-force baselines, else see ``substeps_for``."""
     if not ctrl.hydraulic:
         return 1
     return int(substeps_for(p, np.asarray(ctrl.K)[None], dt)[0])
@@ -86,29 +82,50 @@ def simulate(
     """Simulate one controller on one road from x(0) = 0.
 
     Returns scalar :class:`Metrics` and, with ``record=True``, the :class:`Trajectory` on the
-    grid t_k = k·dt.  ``substeps`` overrides the automatic choice.  A too-stiff design is not
-    integrated: its metrics are NaN with ``FLAG_TOO_STIFF``.
+    grid t_k = k·dt.  ``substeps`` overrides the automatic choice; gains too stiff for the
+    fixed-step path are integrated by the implicit adaptive solver instead.
     """
-    n = _check_horizon(duration, dt)
+    n = check_horizon(duration, dt)
     sub = substeps_of(p, ctrl, dt) if substeps is None else int(substeps)
-    if sub <= 0:
-        return _stiff_metrics(()), None
-    return _run(p, ctrl, road, dt, n, sub, record)
+    if sub < 0:
+        return _flagged_metrics((), FLAG_UNSTABLE), None
+    if sub > 0:
+        return _run(p, ctrl, road, dt, n, sub, record)
+    metrics, xs, samples, _ = _run_implicit(p, ctrl, road, dt, n)
+    return metrics, (Trajectory(dt * jnp.arange(1, n + 1), xs, samples) if record else None)
 
 
-def _stiff_metrics(shape) -> Metrics:
+_run_implicit = jax.jit(run_adaptive, static_argnames=("n_steps", "solver", "max_steps"))
+
+
+def _flagged_metrics(shape, flags: int) -> Metrics:
+    """NaN metrics for members that are not integrated."""
     nan = np.full(shape, np.nan)
-    return Metrics(*([nan] * 14), valid=np.zeros(shape, bool), flags=np.full(shape, FLAG_TOO_STIFF))
+    return Metrics(*([nan] * 14), valid=np.zeros(shape, bool), flags=np.full(shape, flags))
 
 
-def _bucket(n: int) -> int:
-    """Padded group size: powers of two up to 256, then multiples of 256."""
-    return 1 << (n - 1).bit_length() if n <= 256 else -(-n // 256) * 256
+def _bucket(n: int, n_devices: int) -> int:
+    """Padded group size: powers of two up to 256, then multiples of 256; ≥ ``n_devices``."""
+    size = 1 << (n - 1).bit_length() if n <= 256 else -(-n // 256) * 256
+    return -(-size // n_devices) * n_devices
+
+
+def _shard(K: np.ndarray):
+    """Place the gains on all local devices, split along the batch axis."""
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        return jnp.asarray(K)
+    mesh = Mesh(np.array(devices), ("batch",))
+    return jax.device_put(jnp.asarray(K), NamedSharding(mesh, PartitionSpec("batch")))
 
 
 @partial(jax.jit, static_argnames=("n_steps", "substeps", "road_batched", "plant_batched"))
 def _run_gains(p, K, road, dt, n_steps, substeps, road_batched, plant_batched) -> Metrics:
+    """vmap over gains (and roads, plants) of one run; ``substeps == 0``: implicit solver."""
+
     def one(p, K, road):
+        if substeps == 0:
+            return run_adaptive(p, FuzzyPDC(K), road, dt, n_steps)[0]
         return _run(p, FuzzyPDC(K), road, dt, n_steps, substeps, False)[0]
 
     fn = jax.vmap(one, in_axes=(None, 0, None))
@@ -132,6 +149,7 @@ def simulate_batch(
     dt: float = DEFAULT_DT,
     road_batched: bool = False,
     plant_batched: bool = False,
+    stiff: str = "implicit",
 ) -> Metrics:
     """Metrics of N PDC gain sets, optionally over R stacked roads and P stacked plants.
 
@@ -139,26 +157,37 @@ def simulate_batch(
     (:func:`jaxsusp.roads.stack_roads`); with ``plant_batched`` the plant's carry P
     (:func:`jaxsusp.params.stack_params`).  The result's arrays have shape ``([P,] [R,] N)``
     as numpy.  One member that diverges is flagged in its own entry; the others are unaffected.
+    Members with non-finite gains (``FLAG_NONFINITE``) or an unstable unsaturated closed loop
+    (``FLAG_UNSTABLE``) are not integrated: their metrics are NaN.  Members too stiff
+    for the fixed-step path go to the implicit solver (``stiff="implicit"``) or are flagged
+    ``FLAG_TOO_STIFF`` (``stiff="flag"``).
     """
     K = np.asarray(K, dtype=float)
     if K.ndim != 3 or K.shape[1:] != (2, 6):
         raise InputError(f"gains must have shape (N, 2, 6), got {K.shape}")
-    n = _check_horizon(duration, dt)
+    if stiff not in ("implicit", "flag"):
+        raise InputError(f"stiff must be 'implicit' or 'flag', got {stiff!r}")
+    n = check_horizon(duration, dt)
     plants = (
         [jax.tree_util.tree_map(lambda v, i=i: v[i], p) for i in range(_leading(p))]
         if plant_batched else [p]
     )
     per_plant = np.array([substeps_for(q, K, dt) for q in plants])
-    # The stiffest plant sets the step; a member too stiff on any plant is too stiff.
-    sub = np.where(per_plant.min(axis=0) == 0, 0, per_plant.max(axis=0))
+    # The stiffest plant sets the step; unstable or too stiff on any plant decides the member.
+    worst = per_plant.min(axis=0)
+    sub = np.where(worst <= 0, worst, per_plant.max(axis=0))
     lead = (_leading(p),) if plant_batched else ()
     lead += (_leading(road),) if road_batched else ()
-    out = _stiff_metrics(lead + (K.shape[0],))
-    out = [np.array(v, dtype=float if i < 14 else v.dtype) for i, v in enumerate(out)]
-    for s in np.unique(sub[sub > 0]):
+    finite = np.all(np.isfinite(K), axis=(1, 2))
+    flags = np.select([~finite, sub < 0, sub == 0], [FLAG_NONFINITE, FLAG_UNSTABLE, FLAG_TOO_STIFF], 0)
+    out = [np.array(v) for v in _flagged_metrics(lead + (K.shape[0],), 0)]
+    out[-1][...] = flags
+    groups = np.unique(sub[(sub > 0) | ((sub == 0) & (stiff == "implicit"))])
+    for s in groups:
         idx = np.flatnonzero(sub == s)
-        padded = np.concatenate([idx, np.full(_bucket(idx.size) - idx.size, idx[0])])
-        m = _run_gains(p, jnp.asarray(K[padded]), road, dt, n, int(s), road_batched, plant_batched)
+        size = _bucket(idx.size, jax.local_device_count())
+        padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
+        m = _run_gains(p, _shard(K[padded]), road, dt, n, int(s), road_batched, plant_batched)
         for field, arr in zip(out, m):
             field[..., idx] = np.asarray(arr)[..., : idx.size]
     return Metrics(*out)

@@ -5,7 +5,11 @@ for paper24, −5e4 for paper27, −1e7 for gains a search may propose).  An RK4
 for an eigenvalue λ when h·λ lies inside the RK4 stability region; we take the largest such h
 over the unsaturated closed loops A(f) + B2·K_h(f), f across [f_min, f_max] (memberships
 matching), and over the open loop A(f) (the saturated case), times a safety factor.
-The base sample interval ``dt`` is then split into a power-of-two number of substeps.
+The base sample interval ``dt`` is then split into a number of substeps from a short ladder
+(1, 2, 3, 4, 6, 8, 12, …: powers of two and 1.5 times them), so that batches fall into few
+groups that each compile once.  Measured on road (25): beyond the stability limit RK4 does not
+always blow up — saturation bounds the error and paper26 at 1.35× the limit returned an RMS
+0.13 % off, a plausible wrong number — hence the margin.
 """
 
 from __future__ import annotations
@@ -16,11 +20,9 @@ from .model import input_matrix, membership, state_matrix
 from .params import PlantParams
 
 #: Largest substep count the fixed-step path accepts; stiffer designs are flagged.
-MAX_SUBSTEPS = 1024
+MAX_SUBSTEPS = 128
 #: Fraction of the RK4 stability limit actually used.
-SAFETY = 0.5
-#: |h·λ| allowed for an eigenvalue with Re λ ≥ 0 (the true solution grows; resolve it).
-_UNSTABLE_HLAMBDA = 0.2
+SAFETY = 0.8
 
 
 def _rk4_ray_limits(n_angles: int = 721) -> tuple[np.ndarray, np.ndarray]:
@@ -41,16 +43,22 @@ _RSTAR[0] = 2.0 * np.sqrt(2.0)
 
 
 def rk4_max_step(eigenvalues: np.ndarray) -> np.ndarray:
-    """Largest stable RK4 step [s] for each set of eigenvalues (last axis), no safety factor."""
+    """Largest stable RK4 step [s] for each set of eigenvalues (last axis), no safety factor.
+
+    Eigenvalues with Re λ ≥ 0 are ignored here (see :func:`is_unstable`).
+    """
     lam = np.asarray(eigenvalues, dtype=complex)
     mag = np.abs(lam)
-    stable = lam.real < 0
     theta = np.abs(np.angle(lam))
     rstar = np.interp(np.clip(theta, np.pi / 2, np.pi), _THETA, _RSTAR)
-    limit = np.where(stable, rstar, _UNSTABLE_HLAMBDA)
     with np.errstate(divide="ignore"):
-        h = np.where(mag > 0, limit / np.where(mag > 0, mag, 1.0), np.inf)
+        h = np.where((mag > 0) & (lam.real < 0), rstar / np.where(mag > 0, mag, 1.0), np.inf)
     return h.min(axis=-1)
+
+
+def is_unstable(eigenvalues: np.ndarray) -> np.ndarray:
+    """True where any eigenvalue (last axis) has Re λ ≥ 0."""
+    return np.any(np.asarray(eigenvalues).real >= 0, axis=-1)
 
 
 def closed_loop_eigenvalues(p: PlantParams, K: np.ndarray, n_f: int = 3) -> np.ndarray:
@@ -70,17 +78,24 @@ def closed_loop_eigenvalues(p: PlantParams, K: np.ndarray, n_f: int = 3) -> np.n
     return np.concatenate([np.linalg.eigvals(m) for m in mats], axis=-1)
 
 
-def substeps_for(p: PlantParams, K: np.ndarray, dt: float, safety: float = SAFETY) -> np.ndarray:
-    """Power-of-two substeps per sample interval ``dt`` for each gain set; 0 means too stiff.
+#: Allowed substep counts: powers of two and 1.5 times them, up to MAX_SUBSTEPS.
+LADDER = np.array(sorted({1} | {m * 2**k for k in range(11) for m in (2, 3)}))
+LADDER = LADDER[LADDER <= MAX_SUBSTEPS]
 
-    ``K``: ``(N, 2, 6)``.  Non-finite gains give 0 as well.
+
+def substeps_for(p: PlantParams, K: np.ndarray, dt: float, safety: float = SAFETY) -> np.ndarray:
+    """Substeps per sample interval ``dt`` for each gain set, from :data:`LADDER`.
+
+    ``K``: ``(N, 2, 6)``.  0: too stiff for :data:`MAX_SUBSTEPS`; −1: unstable closed loop
+    (:func:`is_unstable`) or non-finite gains, not worth integrating.
     """
     K = np.asarray(K, dtype=float)
     finite = np.all(np.isfinite(K), axis=(-2, -1))
     Ks = np.where(finite[..., None, None], K, 0.0)
-    h = safety * rk4_max_step(closed_loop_eigenvalues(p, Ks))
+    eig = closed_loop_eigenvalues(p, Ks)
+    h = safety * rk4_max_step(eig)
     with np.errstate(divide="ignore", invalid="ignore"):
-        need = np.ceil(np.log2(np.maximum(dt / h, 1.0)))
-    n = np.where(np.isfinite(need), 2.0 ** np.minimum(need, 62), np.inf)
-    ok = finite & (n <= MAX_SUBSTEPS)
-    return np.where(ok, n, 0).astype(int)
+        need = np.where(h > 0, dt / h, np.inf)
+    pos = np.searchsorted(LADDER, need, side="left")  # smallest rung >= need
+    n = np.where(pos < LADDER.size, LADDER[np.minimum(pos, LADDER.size - 1)], 0)
+    return np.where(finite & ~is_unstable(eig), n, -1).astype(int)

@@ -1,0 +1,52 @@
+"""``jaxsusp simulate``: metrics of one controller on one road (SPEC §6)."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..cli import emit
+from ..controllers import make_controller
+from ..errors import InputError
+from ..params import parse_assignments, plant_params
+from ..roads import make_road
+from ..simulate import simulate
+
+
+def register(sub) -> None:
+    p = sub.add_parser("simulate", help="simulate one controller on one road and print metrics")
+    p.add_argument("--controller", default="fuzzy", help="passive | skyhook | fuzzy (default fuzzy)")
+    p.add_argument("--gains", default="paper24", help="paper24|paper26|paper27|FILE.json (fuzzy only)")
+    p.add_argument("--road", default="paper", help="paper | iso-A..iso-H | bump (default paper)")
+    p.add_argument("--speed", type=float, default=20.0, help="vehicle speed for ISO roads [m/s]")
+    p.add_argument("--seed", type=int, default=0, help="seed of ISO roads")
+    p.add_argument("--duration", type=float, default=5.0, help="horizon [s] (default 5)")
+    p.add_argument("--dt", type=float, default=1e-3, help="sample interval of metrics [s]")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a plant parameter")
+    p.add_argument("--plot", metavar="FILE.png", help="time histories against passive and skyhook")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    plant = plant_params(parse_assignments(args.set))
+    ctrl = make_controller(args.controller, args.gains)
+    road = make_road(args.road, seed=args.seed, speed=args.speed)
+    if not args.duration > 0:
+        raise InputError(f"--duration must be > 0 s, got {args.duration}")
+    metrics, traj = simulate(plant, ctrl, road, args.duration, args.dt, record=bool(args.plot))
+    label = args.gains if args.controller == "fuzzy" else args.controller
+    result = {"controller": args.controller, "label": label, "road": args.road,
+              "duration": args.duration, **metrics.to_dict()}
+    if args.plot:
+        runs = {}
+        for base in ("passive", "skyhook"):
+            if base != args.controller:
+                runs[base] = simulate(plant, make_controller(base), road, args.duration, args.dt, record=True)[1]
+        if traj is not None:
+            runs[label] = traj
+        from ..plotting import plot_time_histories
+
+        result["plot"] = str(plot_time_histories(runs, plant, args.plot, title=f"{label} on road {args.road}"))
+    width = max(len(k) for k in result)
+    emit(result, args.json, "\n".join(f"{k:<{width}}  {v}" for k, v in result.items()))
+    return 0

@@ -1,0 +1,170 @@
+"""Verification of an LMI certificate that does not trust the solver (SPEC §5, issue 3).
+
+Everything here works in the ORIGINAL (SI) state coordinates, from the numbers a design
+returns — Q (6×6), Y_i = K_i·Q (1×6), μ = 1/ϵ, γ — and the plant matrices of
+:mod:`jaxsusp.model`; it never sees the solver's scaled variables or status.
+
+* :func:`lmi19` and :func:`lmi23` assemble the matrices of (19) and (23) numerically.
+* :func:`definiteness_margin` reports the largest eigenvalue of a symmetric matrix after a
+  Jacobi equilibration D·M·D, D = diag(|M_ii|)^(-1/2).  That is a congruence, so the sign of
+  every eigenvalue (the inertia) is that of M itself, while raw SI entries spanning 1e-10 to
+  1e9 would drown a small eigenvalue in rounding.  The margin is dimensionless; < 0 is negative
+  definite.  It is independent of the scaling the solver used.
+* :func:`hinf_norm` is a vectorised frequency sweep of |C(jωI − A)⁻¹B|, refined by golden
+  sections around the largest peaks.
+* The sector argument of (8) covers every saturation slope k ∈ [ε, 1] (ū = k·u), so the frozen
+  closed loops A_i + k·B2·K_i must be Hurwitz with an H∞ norm from w to z below γ at each
+  vertex i and for k ∈ {ε, (1+ε)/2, 1}.  Cross terms A_i + B2·K_j (i ≠ j) are not checked: B2
+  is the same at both vertices, so the PDC closed loop Σ h_i(A_i + B2 K_i) never contains them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: LMI (19) must be negative definite: its equilibrated margin must be below this.
+STRICT_TOL = 0.0
+#: LMI (23) is non-strict; its equilibrated margin may round to this far below zero.
+NONSTRICT_TOL = -1e-9
+#: H∞ norm may exceed γ by this relative amount (the sweep's own accuracy).
+HINF_RTOL = 1e-6
+
+
+@dataclass(frozen=True)
+class Verification:
+    """Outcome of :func:`verify_certificate`; ``ok`` is the only verdict a caller should use."""
+
+    ok: bool
+    margin19: float  #: max equilibrated eigenvalue of (19) over i (must be < 0)
+    margin23: float  #: min equilibrated eigenvalue of (23) over i (must be ≥ 0, to rounding)
+    margin_q: float  #: min equilibrated eigenvalue of Q (must be > 0)
+    max_real_eig: float  #: largest Re λ over the frozen closed loops [1/s]
+    hinf: float  #: largest swept H∞ norm of w → z over the frozen closed loops
+    gamma: float
+    reason: str = ""
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def definiteness_margin(M: np.ndarray) -> tuple[float, float]:
+    """(min, max) eigenvalue of D·M·D, D = diag(|M_ii|)^(-1/2); same inertia as M (symmetric)."""
+    M = 0.5 * (M + M.T)
+    d = np.sqrt(np.abs(np.diag(M)))
+    d = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 1.0)
+    ev = np.linalg.eigvalsh(d[:, None] * M * d[None, :])
+    return float(ev[0]), float(ev[-1])
+
+
+def lmi19(A, B1, B2, C, Q, Y, mu, gamma, eps) -> np.ndarray:
+    """The 9×9 matrix Φ of (19) for one vertex, with ϵ⁻¹ = ``mu``; must be ≺ 0.
+
+    Shapes: A (6,6), B1 (6,1), B2 (6,1), C (1,6), Q (6,6), Y (1,6); ``eps`` is ε ∈ (0, 1).
+    """
+    a = 0.5 * (1.0 + eps)
+    b = (2.0 / (1.0 - eps)) ** 2
+    M11 = A @ Q + Q @ A.T + a * (Y.T @ B2.T + B2 @ Y) + mu * (B2 @ B2.T)
+    z = np.zeros((1, 1))
+    return np.block([
+        [M11, Y.T, Q @ C.T, B1],
+        [Y, -b * mu * np.eye(1), z, z],
+        [C @ Q, z, -np.eye(1), z],
+        [B1.T, z, z, -gamma**2 * np.eye(1)],
+    ])
+
+
+def lmi23(Q, Y, eps, rho, ulim) -> np.ndarray:
+    """The 7×7 matrix of (23), [[(u_lim/ε)², Y], [Yᵀ, Q/ρ_p]]; must be ⪰ 0."""
+    return np.block([[np.array([[(ulim / eps) ** 2]]), Y], [Y.T, Q / rho]])
+
+
+def hinf_norm(A, B, C, n_grid: int = 600, w_min: float = 1e-2, w_max: float = 1e5) -> float:
+    """H∞ norm of C(sI − A)⁻¹B (SISO, D = 0) by a log sweep refined at the top peaks.
+
+    Returns ``inf`` for a non-Hurwitz A.  ω in rad/s; the grid spans the plant's modes
+    (0.003 to ~1e4 rad/s for the closed loops met here) and is widened to the spectrum.
+    """
+    lam = np.linalg.eigvals(A)
+    if np.max(lam.real) >= 0:
+        return float("inf")
+    mags = np.abs(lam[np.abs(lam) > 0])
+    lo = min(w_min, 0.1 * mags.min()) if mags.size else w_min
+    hi = max(w_max, 10.0 * mags.max()) if mags.size else w_max
+    # Put grid points on every lightly damped mode's natural frequency, where peaks sit.
+    w = np.unique(np.concatenate([np.logspace(np.log10(lo), np.log10(hi), n_grid), mags]))
+    g = _gain(A, B, C, w)
+    best = float(max(g.max(), _gain(A, B, C, np.array([0.0]))[0]))
+    for k in np.argsort(g)[-4:]:  # refine around the four largest grid values
+        a, b = w[max(k - 1, 0)], w[min(k + 1, w.size - 1)]
+        best = max(best, _golden_max(A, B, C, a, b))
+    return best
+
+
+def _gain(A, B, C, w):
+    n = A.shape[0]
+    M = 1j * w[:, None, None] * np.eye(n)[None] - A[None]
+    x = np.linalg.solve(M, np.broadcast_to(B, (w.size,) + B.shape))
+    return np.abs((C[None] @ x)[:, 0, 0])
+
+
+def _golden_max(A, B, C, a, b, iters: int = 40) -> float:
+    r = 0.5 * (np.sqrt(5.0) - 1.0)
+    c, d = b - r * (b - a), a + r * (b - a)
+    gc, gd = _gain(A, B, C, np.array([c, d]))
+    for _ in range(iters):
+        if gc > gd:
+            b, d, gd = d, c, gc
+            c = b - r * (b - a)
+            gc = _gain(A, B, C, np.array([c]))[0]
+        else:
+            a, c, gc = c, d, gd
+            d = a + r * (b - a)
+            gd = _gain(A, B, C, np.array([d]))[0]
+    return float(max(gc, gd))
+
+
+def frozen_closed_loops(A_list, B2, K, eps) -> list[np.ndarray]:
+    """A_i + k·B2·K_i for each vertex i and k ∈ {ε, (1+ε)/2, 1}; ``K`` is (2, 6)."""
+    K = np.asarray(K, dtype=float).reshape(2, 6)
+    return [A + k * B2 @ K[i : i + 1] for i, A in enumerate(A_list)
+            for k in (eps, 0.5 * (1.0 + eps), 1.0)]
+
+
+def verify_certificate(A_list, B1, B2, C, ulim, Q, Y_list, mu, gamma, eps, rho,
+                       check_hinf: bool = True) -> Verification:
+    """Check (Q, Y1, Y2, μ, γ) against (19), (23), Q ≻ 0, stability and H∞ ≤ γ.
+
+    Everything in original coordinates; ``Y_list`` holds two (1, 6) rows, K_i = Y_i Q⁻¹.
+    """
+    Q = 0.5 * (np.asarray(Q, float) + np.asarray(Q, float).T)
+    Y_list = [np.asarray(Y, float).reshape(1, 6) for Y in Y_list]
+    vals = [Q, mu, gamma, *Y_list]
+    if not all(np.all(np.isfinite(v)) for v in vals):
+        return Verification(False, np.nan, np.nan, np.nan, np.nan, np.nan, float(gamma),
+                            "non-finite certificate")
+    m19 = max(definiteness_margin(lmi19(A, B1, B2, C, Q, Y, mu, gamma, eps))[1]
+              for A, Y in zip(A_list, Y_list))
+    m23 = min(definiteness_margin(lmi23(Q, Y, eps, rho, ulim))[0] for Y in Y_list)
+    mq = definiteness_margin(Q)[0]
+    reasons = []
+    if not m19 < STRICT_TOL:
+        reasons.append(f"LMI (19) not negative definite (margin {m19:.3g})")
+    if not m23 >= NONSTRICT_TOL:
+        reasons.append(f"LMI (23) violated (margin {m23:.3g})")
+    if not (mq > 0 and mu > 0):
+        reasons.append("Q or mu not positive")
+    max_re, hinf = np.nan, np.nan
+    if not reasons:  # gains exist only for an invertible Q
+        K = np.vstack([np.linalg.solve(Q, Y.T).T for Y in Y_list])  # Y Q⁻¹, Q symmetric
+        loops = frozen_closed_loops(A_list, B2, K, eps)
+        max_re = float(max(np.linalg.eigvals(M).real.max() for M in loops))
+        if max_re >= 0:
+            reasons.append(f"frozen closed loop not Hurwitz (max Re {max_re:.3g})")
+        elif check_hinf:
+            hinf = max(hinf_norm(M, B1, C) for M in loops)
+            if hinf > gamma * (1.0 + HINF_RTOL):
+                reasons.append(f"swept H-inf norm {hinf:.6g} exceeds gamma {gamma:.6g}")
+    return Verification(not reasons, m19, m23, mq, max_re, float(hinf), float(gamma),
+                        "; ".join(reasons))
