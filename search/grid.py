@@ -1,0 +1,177 @@
+"""Design-space maps over ε × log10 ρ_p, and the Pareto plot of a search.
+
+:func:`run_grid` evaluates an ``n_eps × n_rho`` grid (default 40 × 40) with the same machinery
+as the GA (solves fanned out, simulations batched), chunk by chunk, rewriting ``grid.csv``
+after each chunk.  :func:`plot_grid` draws five panels — feasibility, γ, RMS acceleration,
+saturation fraction, max force — on a log ρ_p axis, cells without a ranked design hatched,
+the paper's three points and a search's Pareto set overlaid.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from jaxsusp.controllers import PRESETS
+from jaxsusp.errors import InputError
+
+from .checkpoint import records_table, write_csv
+from .evaluate import OK, SimSetup, evaluate_points, synthesize
+from .executors import SolvePool
+
+GRID_EPS = (0.02, 0.98)  #: default ε range of the grid (cell centres)
+GRID_LOG_RHO = (-8.0, 2.0)  #: default log10 ρ_p range of the grid (cell centres)
+STATUS_CODES = {"ok": 0, "invalid": 1, "unverified": 2, "infeasible": 3, "error": 4, "timeout": 4, "crash": 4}
+STATUS_LABELS = ("ranked", "sim. invalid", "unverified", "infeasible", "solve failed")
+
+
+def grid_axes(n_eps: int = 40, n_rho: int = 40, eps_range=GRID_EPS, log_rho_range=GRID_LOG_RHO):
+    """Cell centres: ε ``(n_eps,)`` and log10 ρ_p ``(n_rho,)``, both evenly spaced."""
+    for name, n in (("n-eps", n_eps), ("n-rho", n_rho)):
+        if isinstance(n, bool) or int(n) != n or n < 1:
+            raise InputError(f"--{name} must be a positive integer, got {n}")
+    lo, hi = eps_range
+    if not (0.0 < lo <= hi < 1.0):
+        raise InputError(f"eps range must satisfy 0 < low <= high < 1, got [{lo}, {hi}]")
+    a, b = log_rho_range
+    if not (math.isfinite(a) and math.isfinite(b) and a <= b):
+        raise InputError(f"log10 rho range must be finite with low <= high, got [{a}, {b}]")
+    return np.linspace(lo, hi, int(n_eps)), np.linspace(a, b, int(n_rho))
+
+
+def grid_points(eps: np.ndarray, log_rho: np.ndarray) -> np.ndarray:
+    """All (ε, ρ_p) pairs ``(n_eps·n_rho, 2)``, ε varying slowest."""
+    E, L = np.meshgrid(eps, log_rho, indexing="ij")
+    return np.column_stack([E.ravel(), 10.0 ** L.ravel()])
+
+
+def run_grid(eps, log_rho, pool: SolvePool, setup: SimSetup, out_csv: str | Path | None = None,
+             synth=synthesize, options: dict | None = None, chunk: int = 200, on_chunk=None) -> list[dict]:
+    """Records of every grid point, in :func:`grid_points` order; ``grid.csv`` after each chunk."""
+    pts = grid_points(eps, log_rho)
+    records: list[dict] = []
+    for start in range(0, len(pts), chunk):
+        records += evaluate_points(pts[start:start + chunk], pool, setup, synth, options)
+        if out_csv is not None:
+            write_csv(out_csv, *records_table(records))
+        if on_chunk:
+            on_chunk(len(records), len(pts))
+    return records
+
+
+def _field(records, name, shape) -> np.ndarray:
+    v = np.array([r[name] if r["status"] == OK else np.nan for r in records], dtype=float)
+    return v.reshape(shape)
+
+
+def _edges(c: np.ndarray) -> np.ndarray:
+    """Cell edges ``(n+1,)`` around evenly spaced centres ``c`` ``(n,)``."""
+    if c.size == 1:
+        return np.array([c[0] - 0.5, c[0] + 0.5])
+    h = np.diff(c)
+    return np.concatenate([[c[0] - h[0] / 2], c[:-1] + h / 2, [c[-1] + h[-1] / 2]])
+
+
+def _overlay(ax, pareto) -> None:
+    for name, pr in PRESETS.items():
+        ax.plot(pr["eps"], pr["rho"], "w*", ms=11, mec="k")
+        ax.annotate(name, (pr["eps"], pr["rho"]), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    if pareto:
+        ax.plot([r["eps"] for r in pareto], [r["rho"] for r in pareto], "o", mfc="none", mec="m",
+                ms=6, label="GA Pareto")
+
+
+def plot_grid(records: list[dict], eps, log_rho, path: str | Path, pareto=None, title: str = "") -> Path:
+    """One figure, five panels over ε × ρ_p (log axis); returns the PNG path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import BoundaryNorm, ListedColormap
+
+    shape = (len(eps), len(log_rho))
+    xe, ye = _edges(np.asarray(eps)), 10.0 ** _edges(np.asarray(log_rho))
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8.5), constrained_layout=True)
+    status = np.array([STATUS_CODES.get(r["status"], 4) for r in records], float).reshape(shape)
+    cmap = ListedColormap(["#2ca02c", "#ff7f0e", "#bcbd22", "#7f7f7f", "#d62728"])
+    ax = axes.flat[0]
+    m = ax.pcolormesh(xe, ye, status.T, cmap=cmap, norm=BoundaryNorm(np.arange(-0.5, 5.5), 5))
+    cb = fig.colorbar(m, ax=ax, ticks=range(5))
+    cb.ax.set_yticklabels(STATUS_LABELS, fontsize=7)
+    ax.set_title("feasibility")
+    panels = (("gamma", "γ (certified L2 gain)"), ("rms_accel", "RMS sprung accel. [m/s²]"),
+              ("saturation_fraction", "saturation fraction"), ("max_force", "max |F_a| [N]"))
+    for ax, (name, label) in zip(axes.flat[1:], panels):
+        ax.set_facecolor("0.85")
+        ax.add_patch(matplotlib.patches.Rectangle((xe[0], ye[0]), xe[-1] - xe[0], ye[-1] - ye[0],
+                                                  fill=False, hatch="xx", color="0.6", lw=0, zorder=0))
+        m = ax.pcolormesh(xe, ye, _field(records, name, shape).T, cmap="viridis", zorder=1)
+        fig.colorbar(m, ax=ax)
+        ax.set_title(label + "  (hatched: no ranked design)")
+    for ax in axes.flat[:5]:
+        ax.set_yscale("log")
+        ax.set_xlabel("ε")
+        ax.set_ylabel("ρ_p")
+        _overlay(ax, pareto)
+    axes.flat[5].axis("off")
+    axes.flat[5].text(0.0, 0.5, _summary(records), family="monospace", fontsize=9, va="center")
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _summary(records) -> str:
+    counts: dict[str, int] = {}
+    for r in records:
+        counts[r["status"]] = counts.get(r["status"], 0) + 1
+    return "cells by status\n" + "\n".join(f"  {k:<11} {v:5d}" for k, v in sorted(counts.items()))
+
+
+def plot_pareto(records: list[dict], pareto: list[dict], baselines: dict, path: str | Path) -> Path:
+    """RMS acceleration vs saturation of every ranked design, the Pareto set and baselines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = [r for r in records if r["status"] == OK]
+    fig, ax = plt.subplots(figsize=(7, 5), constrained_layout=True)
+    ax.scatter([r["rms_accel"] for r in ok], [r["saturation_fraction"] for r in ok], s=12, c="0.6",
+               label=f"ranked designs ({len(ok)})")
+    ax.plot([r["rms_accel"] for r in pareto], [r["saturation_fraction"] for r in pareto], "mo-",
+            label=f"Pareto set ({len(pareto)})")
+    for name, m in baselines.items():
+        if m.get("saturation_fraction") is None or not math.isfinite(m["saturation_fraction"]):
+            ax.axvline(m["rms_accel"], ls="--", lw=1, color="k")
+            ax.annotate(name, (m["rms_accel"], 0), rotation=90, fontsize=8, va="bottom")
+        else:
+            ax.plot(m["rms_accel"], m["saturation_fraction"], "k*", ms=10)
+            ax.annotate(name, (m["rms_accel"], m["saturation_fraction"]), xytext=(4, 4),
+                        textcoords="offset points", fontsize=8)
+    ax.set_xlabel("RMS sprung acceleration [m/s²] (mean over roads)")
+    ax.set_ylabel("saturation fraction")
+    ax.legend(fontsize=8)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def read_pareto_csv(path: str | Path) -> list[dict]:
+    """Rank-0 ``ok`` rows (eps, rho) of a search's designs.csv, for the overlay."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "designs.csv"
+    if not path.is_file():
+        raise InputError(f"--search: {path} does not exist")
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    return [{"eps": float(r["eps"]), "rho": float(r["rho"])} for r in rows
+            if r.get("status") == OK and r.get("rank") == "0"]
