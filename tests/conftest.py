@@ -1,0 +1,35 @@
+import os
+import sys
+
+# Import jaxsusp first so that it can request one XLA host device per core.
+import jaxsusp  # noqa: F401
+import pytest
+
+from jaxsusp.reference import reference_simulate
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+@pytest.fixture(scope="session")
+def plant():
+    return jaxsusp.plant_params()
+
+
+@pytest.fixture(scope="session")
+def road():
+    return jaxsusp.paper_road()
+
+
+_REFERENCE_CACHE: dict = {}
+
+
+@pytest.fixture(scope="session")
+def reference():
+    """Cached scipy reference runs: reference(key, p, controller, K, road, duration)."""
+
+    def get(key, p, controller, K, road, duration=5.0, **kw):
+        if key not in _REFERENCE_CACHE:
+            _REFERENCE_CACHE[key] = reference_simulate(p, controller, K, road, duration, **kw)
+        return _REFERENCE_CACHE[key]
+
+    return get

@@ -1,0 +1,61 @@
+"""Batched simulation equals one-by-one simulation, and bad members stay in their rows."""
+
+import numpy as np
+import pytest
+
+import jaxsusp as js
+from jaxsusp.metrics import FLAG_NONFINITE, FLAG_UNSTABLE
+from jaxsusp.params import stack_params
+
+
+@pytest.fixture(scope="module")
+def gains():
+    return np.stack([js.load_gains(n) for n in ("paper24", "paper26", "paper27")])
+
+
+def test_batch_equals_one_by_one(plant, road, gains):
+    m = js.simulate_batch(plant, gains, road, duration=2.0)
+    for i, K in enumerate(gains):
+        solo, _ = js.simulate(plant, js.FuzzyPDC(K), road, duration=2.0)
+        for name in ("rms_accel", "peak_accel", "max_force", "max_voltage", "saturation_fraction"):
+            assert getattr(m, name)[i] == pytest.approx(float(getattr(solo, name)), rel=1e-12, abs=1e-15)
+
+
+def test_bad_members_do_not_poison_the_batch(plant, road, gains):
+    nan = gains[0].copy()
+    nan[0, 0] = np.nan
+    unstable = gains[0].copy()
+    unstable[:, 4] = 2.0  # positive force feedback: an eigenvalue in the right half plane
+    batch = np.concatenate([gains[:1], nan[None], unstable[None], gains[1:2]])
+    m = js.simulate_batch(plant, batch, road, duration=1.0)
+    clean = js.simulate_batch(plant, gains[:2], road, duration=1.0)
+    assert list(m.valid) == [True, False, False, True]
+    assert m.flags[1] == FLAG_NONFINITE and m.flags[2] == FLAG_UNSTABLE
+    assert np.isnan(m.rms_accel[1]) and np.isnan(m.rms_accel[2])
+    np.testing.assert_allclose(m.rms_accel[[0, 3]], clean.rms_accel, rtol=1e-12)
+
+
+def test_runtime_divergence_is_flagged_in_its_row(plant, road, gains):
+    """A plant that leaves the model's validity (|F_a| → P_s·A_s) mid-run is flagged."""
+    weak = js.plant_params(Ps=1.5e6)  # P_s·A_s ≈ 500 N: paper24 needs more force than that
+    m = js.simulate_batch(weak, gains[:1], road, duration=2.0)
+    assert not m.valid[0] and m.flags[0] & 2
+
+
+def test_batch_over_roads_and_plants(plant, gains):
+    roads = [js.paper_road(), js.iso8608_road("B", 20.0, seed=1, n_components=40)]
+    plants = [plant, js.plant_params(ms=320.0)]
+    m = js.simulate_batch(stack_params(plants), gains[:2], js.stack_roads(roads), duration=1.0,
+                          road_batched=True, plant_batched=True)
+    assert m.rms_accel.shape == (2, 2, 2)
+    for a, p in enumerate(plants):
+        for b, r in enumerate(roads):
+            solo = js.simulate_batch(p, gains[:2], r, duration=1.0)
+            np.testing.assert_allclose(m.rms_accel[a, b], solo.rms_accel, rtol=1e-10)
+
+
+def test_batch_rejects_bad_shapes(plant, road):
+    with pytest.raises(js.InputError):
+        js.simulate_batch(plant, np.zeros((3, 6)), road)
+    with pytest.raises(js.InputError):
+        js.simulate_batch(plant, np.zeros((1, 2, 6)), road, duration=-1.0)

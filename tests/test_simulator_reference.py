@@ -1,0 +1,79 @@
+"""The JAX simulator against the independent scipy solve_ivp reference (DOP853, rtol 1e-10)."""
+
+import numpy as np
+import pytest
+
+import jaxsusp as js
+
+CASES = [("passive", None), ("skyhook", None), ("fuzzy", "paper24"), ("fuzzy", "paper26"), ("fuzzy", "paper27")]
+RTOL = 5e-3  # the issue's 0.5 %; measured agreement is ~1e-7
+
+
+def _compare(ours, ref, rtol=RTOL):
+    assert ref["success"]
+    assert bool(ours.valid)
+    for key in ("rms_accel", "rms_zs", "max_deflection", "rms_tyre_load", "max_force"):
+        assert float(getattr(ours, key)) == pytest.approx(ref[key], rel=rtol, abs=1e-9), key
+
+
+@pytest.mark.parametrize("controller,gains", CASES)
+def test_paper_road_matches_reference(plant, road, reference, controller, gains):
+    K = js.load_gains(gains) if gains else None
+    ref, _ = reference(("paper", controller, gains), plant, controller, K, road)
+    ours, _ = js.simulate(plant, js.make_controller(controller, gains), road)
+    _compare(ours, ref)
+    if controller == "fuzzy":
+        assert float(ours.max_voltage) == pytest.approx(ref["max_voltage"], rel=1e-3)
+
+
+@pytest.mark.parametrize("controller,gains", [("passive", None), ("skyhook", None), ("fuzzy", "paper24"), ("fuzzy", "paper27")])
+def test_perturbed_plant_matches_reference(reference, road, controller, gains):
+    p = js.plant_params(ms=348.0, kt=170000.0, cs=1200.0, tau=0.004)
+    K = js.load_gains(gains) if gains else None
+    ref, _ = reference(("perturbed", controller, gains), p, controller, K, road, duration=3.0)
+    ours, _ = js.simulate(p, js.make_controller(controller, gains), road, duration=3.0)
+    _compare(ours, ref)
+
+
+@pytest.mark.parametrize("controller,gains", [("passive", None), ("skyhook", None), ("fuzzy", "paper24"), ("fuzzy", "paper26")])
+def test_iso_road_matches_reference(plant, reference, controller, gains):
+    iso = js.iso8608_road("C", speed=15.0, seed=3, n_components=60)
+    K = js.load_gains(gains) if gains else None
+    ref, _ = reference(("iso", controller, gains), plant, controller, K, iso, duration=3.0)
+    ours, _ = js.simulate(plant, js.make_controller(controller, gains), iso, duration=3.0)
+    _compare(ours, ref)
+
+
+def test_bump_road_matches_reference(plant, reference):
+    bump = js.bump_road(height=0.03, length=1.0, speed=10.0, start=0.2)
+    K = js.load_gains("paper24")
+    ref, _ = reference(("bump",), plant, "fuzzy", K, bump, duration=1.5)
+    ours, _ = js.simulate(plant, js.FuzzyPDC(K), bump, duration=1.5)
+    _compare(ours, ref)
+
+
+def test_stiff_candidate_is_simulated_correctly_or_flagged(plant, road, reference):
+    """A spool gain of −4e7 puts a closed-loop pole near −1.3e7 s⁻¹: RK4 at any practical step
+    is unstable, so the batch sends it to the implicit solver; compare with scipy's Radau."""
+    K = js.load_gains("paper24")
+    K[:, 5] = -4e7
+    ref, _ = reference(("stiff",), plant, "fuzzy", K, road, duration=1.0, method="Radau", rtol=1e-8, atol=1e-10)
+    m = js.simulate_batch(plant, K[None], road, duration=1.0)
+    if m.valid[0]:
+        assert m.rms_accel[0] == pytest.approx(ref["rms_accel"], rel=RTOL)
+        assert m.rms_zs[0] == pytest.approx(ref["rms_zs"], rel=RTOL)
+    else:
+        assert np.isnan(m.rms_accel[0]) and m.flags[0] != 0
+    flagged = js.simulate_batch(plant, K[None], road, duration=1.0, stiff="flag")
+    assert not flagged.valid[0] and np.isnan(flagged.rms_accel[0])
+
+
+def test_rk4_beyond_its_stability_limit_is_wrong(plant, road, reference):
+    """Why the step is chosen from the spectra: a fixed step past the limit gives a wrong
+    answer that still looks plausible, and the automatic choice does not."""
+    K = js.load_gains("paper26")
+    ref, _ = reference(("paper", "fuzzy", "paper26"), plant, "fuzzy", K, road)
+    bad, _ = js.simulate(plant, js.FuzzyPDC(K), road, substeps=6)
+    good, _ = js.simulate(plant, js.FuzzyPDC(K), road)
+    assert abs(float(bad.rms_accel) / ref["rms_accel"] - 1) > 1e-3
+    assert abs(float(good.rms_accel) / ref["rms_accel"] - 1) < 1e-5
