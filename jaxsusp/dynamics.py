@@ -14,8 +14,7 @@ from jaxtyping import Array, Float
 
 from .metrics import Sample
 from .model import (
-    disturbance_matrix, input_matrix, membership, nonlinearity, output_matrix, sqrt_argument,
-    state_matrix,
+    disturbance_matrix, input_matrix, membership, nonlinearity, output_matrix, state_matrix,
 )
 from .params import PlantParams
 from .roads import Road, road_input
@@ -77,7 +76,8 @@ def observe(sys: System, ctrl, road: Road, x: Float[Array, "6"], t) -> Sample:
     if ctrl.hydraulic:
         force = x[4]
         u = ctrl.voltage(p, x)
-        arg = sqrt_argument(p, x[4], x[5])
+        # SPEC §1: the model holds only while |F_a| < P_s·A_s, whatever the sign of x6.
+        arg = p.Ps - jnp.abs(x[4]) / p.As
         accel = sys.c @ x
     else:
         xe = _ideal_state(sys, ctrl, x)

@@ -50,7 +50,7 @@ class Sample(NamedTuple):
     voltage: jnp.ndarray  #: commanded voltage before saturation [V]
     saturated: jnp.ndarray  #: |u| > u_lim
     outside_ts: jnp.ndarray  #: |F_a| > force_region
-    sqrt_arg: jnp.ndarray  #: argument of the square root of (4) [Pa]
+    sqrt_arg: jnp.ndarray  #: P_s − |F_a|/A_s: the model is valid while it is positive [Pa]
     f: jnp.ndarray  #: nonlinearity (4)
     h1: jnp.ndarray  #: membership h1
     finite: jnp.ndarray  #: all states finite
