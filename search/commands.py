@@ -33,6 +33,8 @@ def _common(p) -> None:
     p.add_argument("--road-seed", type=int, default=0, help="seed of ISO roads (default 0)")
     p.add_argument("--speed", type=float, default=20.0, help="vehicle speed of ISO roads [m/s]")
     p.add_argument("--duration", type=float, default=5.0, help="simulated horizon [s] (default 5)")
+    p.add_argument("--stiff", default="flag", help="designs too stiff for the fixed-step path: "
+                   "flag (ranked last, default) | implicit (simulated, minutes each)")
     p.add_argument("--executor", default="local", help="local (process pool, default) | dask")
     p.add_argument("--scheduler", metavar="ADDR", help="dask scheduler address (with --executor dask)")
     p.add_argument("--workers", type=int, help="local worker processes (default: CPU count)")
@@ -86,7 +88,7 @@ def _config(args) -> SearchConfig:
         generations=args.generations, population=args.population, seed=args.seed,
         eps_bounds=tuple(args.eps_range), log_rho_bounds=tuple(args.log_rho_range),
         roads=tuple(args.road or ("paper",)), road_seed=args.road_seed, speed=args.speed,
-        duration=args.duration, synth_options=_synth_options(args.synth), time_limit=args.time_limit,
+        duration=args.duration, stiff=args.stiff, synth_options=_synth_options(args.synth), time_limit=args.time_limit,
     ).validate()
 
 
@@ -198,7 +200,7 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
     eps, log_rho = grid_axes(args.n_eps, args.n_rho, tuple(args.eps_range or GRID_EPS),
                              tuple(args.log_rho_range or GRID_LOG_RHO))
     cfg = SearchConfig(roads=tuple(args.road or ("paper",)), road_seed=args.road_seed, speed=args.speed,
-                       duration=args.duration, time_limit=args.time_limit).validate()
+                       duration=args.duration, stiff=args.stiff, time_limit=args.time_limit).validate()
     pareto = read_pareto_csv(args.search) if args.search else None
     out = Path(args.out)
     from tqdm import tqdm

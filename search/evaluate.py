@@ -76,6 +76,9 @@ class SimSetup:
     duration: float = 5.0  #: [s]
     dt: float = 1e-3  #: [s]
     plant: dict = field(default_factory=dict)  #: plant parameter overrides
+    #: designs too stiff for the fixed-step path: ``flag`` (ranked last) or ``implicit``
+    #: (integrated by the simulator's implicit fallback: minutes per design)
+    stiff: str = "flag"
 
     def road_stack(self):
         """The roads as one stacked pytree (leading axis R = len(roads))."""
@@ -120,7 +123,7 @@ def simulate_records(records: list[dict], setup: SimSetup) -> None:
         return
     K = np.stack([records[i]["K"] for i in idx])
     m = simulate_batch(plant_params(setup.plant or None), K, setup.road_stack(), setup.duration,
-                       setup.dt, road_batched=True)  # arrays (R, N)
+                       setup.dt, road_batched=True, stiff=setup.stiff)  # arrays (R, N)
     flags = np.bitwise_or.reduce(np.asarray(m.flags), axis=0)
     valid = np.asarray(m.valid).all(axis=0)
     for j, i in enumerate(idx):

@@ -54,6 +54,7 @@ class SearchConfig:
     speed: float = 20.0  #: vehicle speed of ISO roads [m/s]
     duration: float = 5.0  #: simulated horizon [s]
     dt: float = 1e-3  #: metric sample interval [s]
+    stiff: str = "flag"  #: too-stiff designs: ``flag`` (ranked last) or ``implicit`` (slow)
     synth_options: dict = field(default_factory=dict)  #: keyword arguments of the synthesis
     time_limit: float = DEFAULT_TIME_LIMIT  #: per solve [s]
 
@@ -75,13 +76,15 @@ class SearchConfig:
             make_road(r, seed=self.road_seed, speed=self.speed)  # raises InputError if unknown
         if not (self.duration > 0 and 0 < self.dt <= self.duration):
             raise InputError(f"need duration > 0 and 0 < dt <= duration, got {self.duration}, {self.dt}")
+        if self.stiff not in ("flag", "implicit"):
+            raise InputError(f"stiff must be flag or implicit, got {self.stiff!r}")
         if not self.time_limit > 0:
             raise InputError(f"time limit must be > 0 s, got {self.time_limit}")
         self.roads = tuple(self.roads)
         return self
 
     def sim_setup(self) -> SimSetup:
-        return SimSetup(self.roads, self.road_seed, self.speed, self.duration, self.dt)
+        return SimSetup(self.roads, self.road_seed, self.speed, self.duration, self.dt, stiff=self.stiff)
 
 
 def make_algorithm(cfg: SearchConfig) -> NSGA2:
