@@ -45,6 +45,15 @@ class TaskFailure:
     reason: str
 
 
+def _forkserver(module: str | None):
+    """The forkserver context, preloading the task modules: the server is a fresh interpreter
+    (JAX's threads in this process are never forked) and a new worker is a cheap fork of it,
+    so that rebuilding a pool after a crash or a timeout costs little."""
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["search.evaluate"] + ([module] if module else []))
+    return ctx
+
+
 def _warm(module: str | None) -> int:
     """Warm-up task: import ``module`` in the worker; returns the worker's pid."""
     if module:
@@ -87,8 +96,7 @@ class SolvePool:
 
     def _start(self) -> None:
         if self.kind == "local":
-            ctx = multiprocessing.get_context("spawn")  # JAX in the parent: never fork
-            self._executor = ProcessPoolExecutor(self.workers, mp_context=ctx)
+            self._executor = ProcessPoolExecutor(self.workers, mp_context=_forkserver(self.warm_module))
         else:
             from distributed import Client
 

@@ -101,7 +101,7 @@ def test_infeasible_ranked_last_with_reason(uninterrupted):
     assert all(r["status"] == "ok" for r in pareto_set(recs))
 
 
-def test_crash_hang_error_and_nan_stay_in_their_rows():
+def test_crash_hang_error_and_nan_stay_in_their_rows(pool):
     pts = np.array([[0.5, 1e-5], [0.1, 1e-5], [0.25, 1e-5], [0.35, 1e-5], [0.95, 1e-5], [0.7, 1e-5]])
     with SolvePool("local", workers=2, time_limit=3) as p:
         recs = evaluate_points(pts, p, SETUP, nasty_synth)
@@ -111,8 +111,7 @@ def test_crash_hang_error_and_nan_stay_in_their_rows():
     assert "fake solver bug" in recs[3]["reason"] and "unstable" in recs[4]["reason"]
     assert math.isnan(recs[4]["rms_accel"])
     # the healthy rows equal their own simulation alone
-    with SolvePool("local", workers=1, time_limit=30) as p:
-        alone = evaluate_points(pts[[0, 5]], p, SETUP, nasty_synth)
+    alone = evaluate_points(pts[[0, 5]], pool, SETUP, nasty_synth)
     assert [recs[0]["rms_accel"], recs[5]["rms_accel"]] == pytest.approx(
         [a["rms_accel"] for a in alone], rel=1e-12)
 
