@@ -28,10 +28,15 @@ from .model import disturbance_matrix, input_matrix, output_matrix, vertex_matri
 from .params import PlantParams, plant_params
 from .verify import Verification, verify_certificate
 
-#: Typical magnitudes of x on road (25) [m, m, m/s, m/s, N, m]: the diagonal of T.
-DEFAULT_SCALING = np.array([1e-2, 1e-3, 1e-1, 1e-1, 1e2, 1e-5])
-#: Strictness of (19) and Q ≻ 0 in scaled coordinates: Φ̃ ⪯ −η·I, Q̃ ⪰ η·I.
+#: Diagonal of T [m, m, m/s, m/s, N, m].  Chosen by trial among magnitudes of x on road (25)
+#: (1e-2, 1e-3, 0.1, 0.1, 1e2, 1e-5 and neighbours): this one gave verified points and the
+#: lowest γ* across the paper's (ε, ρ_p); larger ones let Clarabel stop on violated points.
+DEFAULT_SCALING = np.array([1e-2, 1e-3, 1.0, 1.0, 1e3, 1e-3])
+#: Strictness of (19) and Q ≻ 0: Φ ⪯ −η·blkdiag(W, I), Q ⪰ η·W, with W = diag(REF_SCALING²)
+#: fixed in ORIGINAL coordinates, so that every scaling T poses the same problem (without a
+#: margin the min-γ problem has no attained optimum and Clarabel fails).
 ETA = 1e-7
+REF_SCALING = DEFAULT_SCALING.copy()
 #: (23) is posed with (u_lim/ε)² shrunk by this factor, so rounding cannot break it.
 TIGHTEN_23 = 1e-6
 SOLVERS = ("CLARABEL", "SCS")
@@ -77,6 +82,15 @@ def check_eps_rho(eps, rho) -> tuple[float, float]:
 def _sym(M):
     """Symmetric part: cvxpy PSD constraints need an expression it knows to be symmetric."""
     return 0.5 * (M + M.T)
+
+
+def _blkdiag(*blocks):
+    n = sum(b.shape[0] for b in blocks)
+    out, k = np.zeros((n, n)), 0
+    for b in blocks:
+        out[k : k + b.shape[0], k : k + b.shape[0]] = b
+        k += b.shape[0]
+    return out
 
 
 def _s(x):
@@ -174,8 +188,11 @@ class LMIProblem:
         self.g = cp.Variable(nonneg=True, name="g")
         self.phi = [phi19_expr(A, sc.B1, sc.B2, sc.C, self.Q, Y, par.a * Y, self.mu, self.g, par.b)
                     for A, Y in zip(sc.A, self.Y)]
-        self.base = [self.Q >> ETA * np.eye(6)]
-        self.base += [F << -ETA * np.eye(9) for F in self.phi]
+        # The margin weight W in scaled coordinates: T⁻¹·W·T⁻¹ (diagonal).
+        Wt = np.diag((REF_SCALING / sc.T) ** 2)
+        self.Wt = Wt
+        self.base = [self.Q >> ETA * Wt]
+        self.base += [F << -ETA * _blkdiag(Wt, np.eye(3)) for F in self.phi]
         self.base += [lmi23_expr(self.Q, Y, par.c) >> 0 for Y in self.Y]
         self.stage1 = cp.Problem(cp.Minimize(self.g), self.base)
         self._stage2: dict[str, cp.Problem] = {}
@@ -217,7 +234,8 @@ def _crit_effort(P: LMIProblem):
 def _crit_margin(P: LMIProblem):
     """max t with Φ̃_i ⪯ −t·I: the point deepest inside (19) (scaled coordinates)."""
     t = cp.Variable(nonneg=True)
-    return cp.Maximize(t), [F << -t * np.eye(9) for F in P.phi] + [t <= 1.0]
+    W = _blkdiag(P.Wt, np.eye(3))
+    return cp.Maximize(t), [F << -t * W for F in P.phi] + [t <= 1.0]
 
 
 def _crit_logdet(P: LMIProblem):
@@ -240,11 +258,12 @@ def _crit_weighted(P: LMIProblem, f_low: float = 1.0, f_high: float = 8.0):
     B1a, B2a = np.vstack([sc.B1, np.zeros((2, 1))]), np.vstack([sc.B2, np.zeros((2, 1))])
     Ca = np.hstack([np.zeros((1, 6)), Cw])
     cons = [Qw >> ETA * np.eye(2)]
+    Wa = _blkdiag(P.Wt, np.eye(2), np.eye(3))
     for A, Y in zip(sc.A, P.Y):
         Aa = np.block([[A, np.zeros((6, 2))], [Bw @ sc.C, Aw]])
         Ya = cp.hstack([Y, np.zeros((1, 2))])
         F = phi19_expr(Aa, B1a, B2a, Ca, Qa, Ya, P.par.a * Ya, mu_w, g_w, P.par.b)
-        cons.append(F << -ETA * np.eye(11))
+        cons.append(F << -ETA * Wa)
     return cp.Minimize(g_w), cons
 
 
@@ -255,3 +274,256 @@ CRITERIA = {
     "logdet": _crit_logdet,
     "weighted": _crit_weighted,
 }
+
+#: Stage-2 default: chosen by the ride comparison of issue 3 (see README / closing note).
+DEFAULT_CRITERION = "logdet"
+#: Stage-2 γ budget: γ ≤ (1 + δ)·γ*.  RMS accel on road (25) at the paper's (0.516, 3.98e-5)
+#: with logdet: δ = 0.02 → 0.91, 0.05 → 0.65, 0.1 → 0.48, 0.2 → 0.36, 0.5 → 0.27 m/s².
+DEFAULT_DELTA = 0.1
+_OK = ("optimal", "optimal_inaccurate")
+#: Tries per solver name.  Clarabel's exponential cone (logdet) sometimes stops with a
+#: NumericalError at default settings and converges with shorter steps, without
+#: equilibration or at looser tolerances; every answer is
+#: verified anyway.  SCS (first order) rarely verifies here; it is the last resort.
+_TRIES = {
+    "CLARABEL": [("CLARABEL", {}),
+                 ("CLARABEL", {"max_step_fraction": 0.9}),
+                 ("CLARABEL", {"equilibrate_enable": False}),
+                 ("CLARABEL", {"tol_gap_rel": 1e-4, "tol_gap_abs": 1e-4, "tol_feas": 1e-6})],
+    "SCS": [("SCS", {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 10000})],
+}
+
+
+def _try_solve(prob: cp.Problem, solver: str, opts: dict) -> str:
+    """Solve; return the cvxpy status, or 'solver_error: …' when the solver gives up."""
+    try:
+        prob.solve(solver=solver, **opts)
+    except cp.error.SolverError as e:
+        return f"solver_error: {str(e).splitlines()[0][:120]}"
+    return str(prob.status)
+
+
+@dataclass(frozen=True)
+class DesignResult:
+    """One design (or certification): gains, certificate in original coordinates, checks.
+
+    ``feasible`` is true only when the independent :mod:`jaxsusp.verify` check passed.
+    ``K`` (2, 6) [V per SI state unit]; ``Q`` (6, 6); ``Y`` (2, 6); ``gamma`` is the certified
+    L2 gain bound from w [m/s] to z [m/s²]; ``gamma_star`` the stage-1 minimum.
+    """
+
+    eps: float
+    rho: float
+    status: str
+    feasible: bool
+    gamma: float | None = None
+    gamma_star: float | None = None
+    K: np.ndarray | None = None
+    Q: np.ndarray | None = None
+    Y: np.ndarray | None = None
+    mu: float | None = None
+    criterion: str = "min_gamma"
+    delta: float = 0.0
+    solver: str = ""
+    solve_time: float = 0.0
+    verification: Verification | None = None
+    reason: str = ""
+    stage1_K: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def verified(self) -> bool:
+        return bool(self.verification is not None and self.verification.ok)
+
+    def gains_json(self) -> dict:
+        """A gains file (SPEC §6) with the design's provenance; raises if there are no gains."""
+        from .controllers import gains_json
+
+        if self.K is None:
+            raise SolverError(f"no gains: design at eps={self.eps}, rho={self.rho} {self.status}")
+        return gains_json(self.K, eps=self.eps, rho=self.rho, gamma=self.gamma,
+                          criterion=self.criterion, verified=self.verified)
+
+    def as_dict(self) -> dict:
+        """The JSON of ``jaxsusp design`` (SPEC §6 keys plus extras)."""
+        v = self.verification
+        return {
+            "eps": self.eps, "rho": self.rho, "status": self.status, "feasible": self.feasible,
+            "gamma": self.gamma, "gamma_star": self.gamma_star,
+            "K1": None if self.K is None else self.K[0].tolist(),
+            "K2": None if self.K is None else self.K[1].tolist(),
+            "verified": self.verified, "criterion": self.criterion, "delta": self.delta,
+            "solver": self.solver, "solve_time": self.solve_time, "reason": self.reason,
+            "mu": self.mu, "margins": None if v is None else _finite(v.as_dict()),
+        }
+
+    def __str__(self) -> str:
+        head = (f"design eps={self.eps:g} rho={self.rho:g}: {self.status}, "
+                f"feasible={self.feasible}, verified={self.verified}")
+        if self.K is None:
+            return head + (f"\n  reason: {self.reason}" if self.reason else "")
+        v = self.verification
+        rows = [head,
+                f"  gamma = {self.gamma:.6g} (gamma* = {self.gamma_star or float('nan'):.6g}, "
+                f"criterion {self.criterion}, delta {self.delta:g})"]
+        rows += [f"  K{i + 1} = [" + ", ".join(f"{k:.6g}" for k in self.K[i]) + "]" for i in range(2)]
+        if v is not None:
+            rows.append(f"  margins: (19) {v.margin19:.3g}  (23) {v.margin23:.3g}  Q {v.margin_q:.3g}"
+                        f"  max Re eig {v.max_real_eig:.3g}  swept Hinf {v.hinf:.6g}")
+        rows.append(f"  solver {self.solver}, {self.solve_time * 1e3:.1f} ms")
+        if self.reason:
+            rows.append(f"  note: {self.reason}")
+        return "\n".join(rows)
+
+
+def _finite(d: dict) -> dict:
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in d.items()}
+
+
+def _gains(Q: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """K_i = Y_i Q⁻¹ as a (2, 6) array (Q symmetric, so solve Q·K_iᵀ = Y_iᵀ)."""
+    return np.linalg.solve(Q, Y.T).T
+
+
+class _Solves:
+    """Solver fallback plus verification, shared by design and certification."""
+
+    data: PlantLMIData
+
+    def _run(self, prob: cp.Problem, eps: float, rho: float, solver: str, check_hinf: bool):
+        """(status, solver, Verification | None, certificate | None, notes) of the best try.
+
+        Tries Clarabel, then SCS (or only ``solver``); stops at the first verified answer.
+        """
+        order = SOLVERS if solver in (None, "auto") else (solver.upper(),)
+        if order[0] not in SOLVERS:
+            raise InputError(f"unknown solver {solver!r}; use auto, {', '.join(SOLVERS)}")
+        d, notes, best = self.data, [], None
+        tries = [(s, t) for name in order for s, t in _TRIES[name]]
+        for s, opts in tries:
+            status = _try_solve(prob, s, opts)
+            if status in _OK and self.Q.value is not None:
+                cert = self.certificate()
+                v = verify_certificate(d.A, d.B1, d.B2, d.C, d.ulim, *cert, eps, rho,
+                                       check_hinf=check_hinf)
+                if v.ok:
+                    return status, s, v, cert, notes
+                notes.append(f"{s}: {status} but not verified ({v.reason})")
+                best = best or (status, s, v, cert)
+            else:
+                notes.append(f"{s}: {status}")
+                best = best or (status, s, None, None)
+        return (*best, notes)
+
+
+class DesignProblem(LMIProblem, _Solves):
+    """The two-stage design of issue 3 on one plant; build once, call :meth:`design` often."""
+
+    def design(self, eps: float, rho: float, criterion: str = DEFAULT_CRITERION,
+               delta: float = DEFAULT_DELTA, solver: str = "auto",
+               check_hinf: bool = True) -> DesignResult:
+        """Stage 1: min γ²; stage 2 (unless ``criterion='min_gamma'``): γ ≤ (1+δ)γ*, min criterion.
+
+        Never raises for an infeasible or numerically failed (ε, ρ_p): the result says so.
+        """
+        eps, rho = check_eps_rho(eps, rho)
+        if criterion != "min_gamma" and criterion not in CRITERIA:
+            raise InputError(f"unknown criterion {criterion!r}; use min_gamma, {', '.join(CRITERIA)}")
+        if not (np.isfinite(delta) and delta >= 0):
+            raise InputError(f"delta must be a finite number >= 0, got {delta}")
+        t0 = time.perf_counter()
+        self.par.set(eps, rho, self.data.ulim)
+        st, s, v, cert, notes = self._run(self.stage1, eps, rho, solver, check_hinf)
+        common = dict(eps=eps, rho=rho, criterion=criterion, delta=delta)
+        if v is None or not v.ok:
+            status = "infeasible" if "infeasible" in st else ("unverified" if v else st)
+            return DesignResult(status=status, feasible=False, solver=s, verification=v,
+                                solve_time=time.perf_counter() - t0, reason="; ".join(notes),
+                                gamma=None if cert is None else cert[3], **common)
+        gamma_star, K1 = cert[3], _gains(cert[0], cert[1])
+        stage1 = dict(status=st, feasible=True, gamma=gamma_star, gamma_star=gamma_star, K=K1,
+                      Q=cert[0], Y=cert[1], mu=cert[2], solver=s, verification=v, stage1_K=K1)
+        if criterion == "min_gamma":
+            return DesignResult(solve_time=time.perf_counter() - t0, reason="; ".join(notes),
+                                **stage1, **{**common, "delta": 0.0})
+        self.par.g_cap.value = ((1.0 + delta) * gamma_star) ** 2
+        st2, s2, v2, cert2, notes2 = self._run(self.stage2(criterion), eps, rho, solver, check_hinf)
+        if v2 is None or not v2.ok:  # keep the verified stage-1 point, and say why
+            stage1["status"] = f"{st} (stage 2 failed: {'; '.join(notes2)})"
+            return DesignResult(solve_time=time.perf_counter() - t0, **stage1,
+                                **{**common, "criterion": "min_gamma"},
+                                reason=f"stage 2 {criterion} failed")
+        return DesignResult(status=st2, feasible=True, gamma=cert2[3], gamma_star=gamma_star,
+                            K=_gains(cert2[0], cert2[1]), Q=cert2[0], Y=cert2[1], mu=cert2[2],
+                            solver=s2, verification=v2, solve_time=time.perf_counter() - t0,
+                            reason="; ".join(notes + notes2), stage1_K=K1, **common)
+
+
+class CertifyProblem(_Solves):
+    """(19) and (23) with the gains fixed, Y_i = K_i·Q: min γ² over (Q, μ); compiled once."""
+
+    def __init__(self, p: PlantParams | None = None, scaling=None):
+        self.data = plant_data(p)
+        self.sc = sc = scale_plant(self.data, scaling)
+        self.par = par = _Params()
+        # K̃ = K·T in scaled coordinates, and (1+ε)/2·K̃, as Parameters (keeps the problem DPP).
+        self.Kt = [cp.Parameter((1, 6), name=f"K{i + 1}") for i in range(2)]
+        self.aKt = [cp.Parameter((1, 6), name=f"aK{i + 1}") for i in range(2)]
+        self.Q = cp.Variable((6, 6), symmetric=True, name="Q")
+        self.mu = cp.Variable(nonneg=True, name="mu")
+        self.g = cp.Variable(nonneg=True, name="g")
+        Wt = np.diag((REF_SCALING / sc.T) ** 2)
+        cons = [self.Q >> ETA * Wt]
+        for A, K, aK in zip(sc.A, self.Kt, self.aKt):
+            F = phi19_expr(A, sc.B1, sc.B2, sc.C, self.Q, K @ self.Q, aK @ self.Q, self.mu,
+                           self.g, par.b)
+            cons += [F << -ETA * _blkdiag(Wt, np.eye(3)), lmi23_expr(self.Q, K @ self.Q, par.c) >> 0]
+        self.problem = cp.Problem(cp.Minimize(self.g), cons)
+
+    def certificate(self):
+        T = self.sc.T
+        Q = T[:, None] * 0.5 * (self.Q.value + self.Q.value.T) * T[None, :]
+        Y = self._K @ Q
+        return Q, Y, float(self.mu.value), float(np.sqrt(max(self.g.value, 0.0)))
+
+    def certify(self, K1, K2, eps: float, rho: float, solver: str = "auto") -> DesignResult:
+        """Is (K1, K2) certified by (19), (23) at (ε, ρ_p)?  ``feasible`` = certified (verified)."""
+        from .controllers import gains_array
+
+        eps, rho = check_eps_rho(eps, rho)
+        self._K = gains_array(list(np.ravel(K1)), list(np.ravel(K2)))
+        t0 = time.perf_counter()
+        self.par.set(eps, rho, self.data.ulim)
+        for i in range(2):
+            self.Kt[i].value = self._K[i : i + 1] * self.sc.T[None, :]
+            self.aKt[i].value = self.par.a.value * self.Kt[i].value
+        st, s, v, cert, notes = self._run(self.problem, eps, rho, solver, True)
+        ok = v is not None and v.ok
+        return DesignResult(eps=eps, rho=rho, status=st, feasible=ok,
+                            gamma=None if cert is None else cert[3], K=self._K,
+                            Q=None if cert is None else cert[0], Y=None if cert is None else cert[1],
+                            mu=None if cert is None else cert[2], criterion="certify", solver=s,
+                            verification=v, solve_time=time.perf_counter() - t0,
+                            reason="; ".join(notes))
+
+
+_CACHE: dict = {}
+
+
+def _cached(cls, p, scaling):
+    key = (cls.__name__, repr(p), None if scaling is None else tuple(np.ravel(scaling)))
+    if key not in _CACHE:
+        _CACHE[key] = cls(p, scaling)
+    return _CACHE[key]
+
+
+def design(eps: float, rho: float, criterion: str = DEFAULT_CRITERION,
+           delta: float = DEFAULT_DELTA, p: PlantParams | None = None, scaling=None,
+           solver: str = "auto") -> DesignResult:
+    """Two-stage fuzzy H∞ design at (ε, ρ_p); the compiled problem is cached per plant/scaling."""
+    return _cached(DesignProblem, p, scaling).design(eps, rho, criterion, delta, solver)
+
+
+def certify(K1, K2, eps: float, rho: float, p: PlantParams | None = None, scaling=None,
+            solver: str = "auto") -> DesignResult:
+    """Certify fixed gains K1, K2 (6 numbers each) at (ε, ρ_p): ``.feasible`` and ``.gamma``."""
+    return _cached(CertifyProblem, p, scaling).certify(K1, K2, eps, rho, solver)
