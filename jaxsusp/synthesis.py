@@ -18,6 +18,7 @@ stage 1 minimises γ²; stage 2 keeps γ ≤ (1+δ)·γ* and picks the point by 
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import cvxpy as cp
@@ -297,9 +298,11 @@ _TRIES = {
 def _try_solve(prob: cp.Problem, solver: str, opts: dict) -> str:
     """Solve; return the cvxpy status, or 'solver_error: …' when the solver gives up."""
     try:
-        prob.solve(solver=solver, **opts)
+        with warnings.catch_warnings():  # "may be inaccurate": the verification decides
+            warnings.simplefilter("ignore")
+            prob.solve(solver=solver, **opts)
     except cp.error.SolverError as e:
-        return f"solver_error: {str(e).splitlines()[0][:120]}"
+        return "solver_error" if "failed" in str(e) else f"solver_error: {str(e)[:80]}"
     return str(prob.status)
 
 
@@ -409,7 +412,7 @@ class _Solves:
                     return status, s, v, cert, notes
                 notes.append(f"{s}: {status} but not verified ({v.reason})")
                 best = best or (status, s, v, cert)
-            else:
+            elif f"{s}: {status}" not in notes:
                 notes.append(f"{s}: {status}")
                 best = best or (status, s, None, None)
         return (*best, notes)
@@ -435,7 +438,8 @@ class DesignProblem(LMIProblem, _Solves):
         st, s, v, cert, notes = self._run(self.stage1, eps, rho, solver, check_hinf)
         common = dict(eps=eps, rho=rho, criterion=criterion, delta=delta)
         if v is None or not v.ok:
-            status = "infeasible" if "infeasible" in st else ("unverified" if v else st)
+            status = ("infeasible" if any("infeasible" in n for n in notes)
+                      else "unverified" if v else "solver_failed")
             return DesignResult(status=status, feasible=False, solver=s, verification=v,
                                 solve_time=time.perf_counter() - t0, reason="; ".join(notes),
                                 gamma=None if cert is None else cert[3], **common)

@@ -10,8 +10,8 @@ returns — Q (6×6), Y_i = K_i·Q (1×6), μ = 1/ϵ, γ — and the plant matri
   every eigenvalue (the inertia) is that of M itself, while raw SI entries spanning 1e-10 to
   1e9 would drown a small eigenvalue in rounding.  The margin is dimensionless; < 0 is negative
   definite.  It is independent of the scaling the solver used.
-* :func:`hinf_norm` is a vectorised frequency sweep of |C(jωI − A)⁻¹B|, refined by golden
-  sections around the largest peaks.
+* :func:`hinf_norm` is a vectorised frequency sweep of |C(jωI − A)⁻¹B|, refined by zooming
+  into the largest peaks.
 * The sector argument of (8) covers every saturation slope k ∈ [ε, 1] (ū = k·u), so the frozen
   closed loops A_i + k·B2·K_i must be Hurwitz with an H∞ norm from w to z below γ at each
   vertex i and for k ∈ {ε, (1+ε)/2, 1}.  Cross terms A_i + B2·K_j (i ≠ j) are not checked: B2
@@ -80,49 +80,45 @@ def lmi23(Q, Y, eps, rho, ulim) -> np.ndarray:
     return np.block([[np.array([[(ulim / eps) ** 2]]), Y], [Y.T, Q / rho]])
 
 
-def hinf_norm(A, B, C, n_grid: int = 600, w_min: float = 1e-2, w_max: float = 1e5) -> float:
-    """H∞ norm of C(sI − A)⁻¹B (SISO, D = 0) by a log sweep refined at the top peaks.
+def hinf_norm(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1e5):
+    """H∞ norm of C(sI − A)⁻¹B (SISO, D = 0) by a log sweep refined around the top peaks.
 
-    Returns ``inf`` for a non-Hurwitz A.  ω in rad/s; the grid spans the plant's modes
-    (0.003 to ~1e4 rad/s for the closed loops met here) and is widened to the spectrum.
+    ``A`` is (n, n) or a stack (L, n, n) (then the result is an (L,) array).  Returns ``inf``
+    for a non-Hurwitz A.  ω in rad/s; the grid spans [w_min, w_max] widened to the spectrum,
+    plus every eigenvalue's modulus (where lightly damped peaks sit); the four largest grid
+    values are zoomed into three times on a 16-point sub-grid (relative accuracy ~1e-9).
     """
+    A = np.asarray(A, dtype=float)
+    single = A.ndim == 2
+    A = A[None] if single else A
     lam = np.linalg.eigvals(A)
-    if np.max(lam.real) >= 0:
-        return float("inf")
     mags = np.abs(lam[np.abs(lam) > 0])
-    lo = min(w_min, 0.1 * mags.min()) if mags.size else w_min
-    hi = max(w_max, 10.0 * mags.max()) if mags.size else w_max
-    # Put grid points on every lightly damped mode's natural frequency, where peaks sit.
-    w = np.unique(np.concatenate([np.logspace(np.log10(lo), np.log10(hi), n_grid), mags]))
+    lo, hi = min(w_min, 0.1 * mags.min()), max(w_max, 10.0 * mags.max())
+    w = np.unique(np.concatenate([[0.0], np.logspace(np.log10(lo), np.log10(hi), n_grid), mags]))
+    w = np.broadcast_to(w, (A.shape[0], w.size))
     g = _gain(A, B, C, w)
-    best = float(max(g.max(), _gain(A, B, C, np.array([0.0]))[0]))
-    for k in np.argsort(g)[-4:]:  # refine around the four largest grid values
-        a, b = w[max(k - 1, 0)], w[min(k + 1, w.size - 1)]
-        best = max(best, _golden_max(A, B, C, a, b))
-    return best
+    best = g.max(axis=1)
+    for k in range(4):  # zoom around each loop's k-th largest grid value
+        idx = np.argsort(g, axis=1)[:, -1 - k]
+        a = w[np.arange(A.shape[0]), np.maximum(idx - 1, 0)]
+        b = w[np.arange(A.shape[0]), np.minimum(idx + 1, w.shape[1] - 1)]
+        for _ in range(3):
+            sub = a[:, None] + (b - a)[:, None] * np.linspace(0.0, 1.0, 16)[None]
+            gs = _gain(A, B, C, sub)
+            j = gs.argmax(axis=1)
+            best = np.maximum(best, gs.max(axis=1))
+            r = np.arange(A.shape[0])
+            a, b = sub[r, np.maximum(j - 1, 0)], sub[r, np.minimum(j + 1, 15)]
+    best = np.where(lam.real.max(axis=1) >= 0, np.inf, best)
+    return float(best[0]) if single else best
 
 
 def _gain(A, B, C, w):
-    n = A.shape[0]
-    M = 1j * w[:, None, None] * np.eye(n)[None] - A[None]
-    x = np.linalg.solve(M, np.broadcast_to(B, (w.size,) + B.shape))
-    return np.abs((C[None] @ x)[:, 0, 0])
-
-
-def _golden_max(A, B, C, a, b, iters: int = 40) -> float:
-    r = 0.5 * (np.sqrt(5.0) - 1.0)
-    c, d = b - r * (b - a), a + r * (b - a)
-    gc, gd = _gain(A, B, C, np.array([c, d]))
-    for _ in range(iters):
-        if gc > gd:
-            b, d, gd = d, c, gc
-            c = b - r * (b - a)
-            gc = _gain(A, B, C, np.array([c]))[0]
-        else:
-            a, c, gc = c, d, gd
-            d = a + r * (b - a)
-            gd = _gain(A, B, C, np.array([d]))[0]
-    return float(max(gc, gd))
+    """|C(jωI − A)⁻¹B| for a stack A (L, n, n) on frequencies w (L, m): (L, m)."""
+    n = A.shape[-1]
+    M = 1j * w[:, :, None, None] * np.eye(n) - A[:, None]
+    x = np.linalg.solve(M, np.broadcast_to(B, M.shape[:2] + B.shape))
+    return np.abs((C @ x)[..., 0, 0])
 
 
 def frozen_closed_loops(A_list, B2, K, eps) -> list[np.ndarray]:
@@ -163,7 +159,7 @@ def verify_certificate(A_list, B1, B2, C, ulim, Q, Y_list, mu, gamma, eps, rho,
         if max_re >= 0:
             reasons.append(f"frozen closed loop not Hurwitz (max Re {max_re:.3g})")
         elif check_hinf:
-            hinf = max(hinf_norm(M, B1, C) for M in loops)
+            hinf = float(np.max(hinf_norm(np.stack(loops), B1, C)))
             if hinf > gamma * (1.0 + HINF_RTOL):
                 reasons.append(f"swept H-inf norm {hinf:.6g} exceeds gamma {gamma:.6g}")
     return Verification(not reasons, m19, m23, mq, max_re, float(hinf), float(gamma),

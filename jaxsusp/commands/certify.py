@@ -1,0 +1,37 @@
+"""``jaxsusp certify --gains NAME|FILE.json --eps E --rho R [--json]``.
+
+Keys certified and gamma (the smallest certified L2 gain with the gains fixed), plus extras.
+Not certified is a result (exit 0); bad input exits 2.
+"""
+
+from __future__ import annotations
+
+from .design import _number  # noqa: F401 (shared parser)
+
+
+def register(subparsers) -> None:
+    ps = subparsers.add_parser("certify", help="certify fixed gains against LMIs (19), (23)")
+    ps.add_argument("--gains", required=True, help="paper24|paper26|paper27 or a gains file")
+    ps.add_argument("--eps", required=True, help="saturation sector, in (0, 1)")
+    ps.add_argument("--rho", required=True, help="ellipsoid level rho_p > 0")
+    ps.add_argument("--solver", default="auto", choices=["auto", "clarabel", "scs"])
+    ps.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    ps.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..cli import emit
+    from ..controllers import load_gains
+    from ..synthesis import certify, check_eps_rho
+
+    eps, rho = check_eps_rho(_number("eps")(args.eps), _number("rho")(args.rho))
+    K = load_gains(args.gains)
+    r = certify(K[0], K[1], eps, rho, solver=args.solver)
+    out = {"certified": r.feasible, "gamma": r.gamma if r.feasible else None,
+           "gains": args.gains, **{k: v for k, v in r.as_dict().items()
+                                   if k in ("eps", "rho", "status", "solver", "solve_time",
+                                            "reason", "margins")}}
+    text = (f"certify {args.gains} at eps={r.eps:g} rho={r.rho:g}: certified={r.feasible}"
+            + (f", gamma = {r.gamma:.6g}" if r.feasible else f" ({r.status}; {r.reason})"))
+    emit(out, args.json, text=text)
+    return 0

@@ -1,0 +1,50 @@
+"""``jaxsusp design --eps E --rho R [--criterion C] [--delta D] [--solver S] [--json]``.
+
+Prints the design of SPEC §6 (keys eps, rho, status, feasible, gamma, K1, K2, verified, plus
+extras); the JSON is also a valid gains file when feasible.  An infeasible (ε, ρ_p) is a
+result (exit 0, ``"feasible": false`` and the solver's reason), bad input exit 2.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+def _number(name: str):
+    def parse(text: str) -> float:
+        from ..errors import InputError
+
+        try:
+            v = float(text)
+        except ValueError:
+            raise InputError(f"--{name}: {text!r} is not a number") from None
+        if not math.isfinite(v):
+            raise InputError(f"--{name} must be finite, got {text}")
+        return v
+
+    return parse
+
+
+def register(subparsers) -> None:
+    from ..synthesis import CRITERIA, DEFAULT_CRITERION, DEFAULT_DELTA
+
+    ps = subparsers.add_parser("design", help="fuzzy H-infinity design by LMIs (19), (23)")
+    ps.add_argument("--eps", required=True, help="saturation sector, in (0, 1)")
+    ps.add_argument("--rho", required=True, help="ellipsoid level rho_p > 0")
+    ps.add_argument("--criterion", default=DEFAULT_CRITERION,
+                    choices=["min_gamma", *CRITERIA], help="stage-2 selection criterion")
+    ps.add_argument("--delta", type=str, default=str(DEFAULT_DELTA),
+                    help="stage-2 budget: gamma <= (1+delta) gamma*")
+    ps.add_argument("--solver", default="auto", choices=["auto", "clarabel", "scs"])
+    ps.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    ps.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..cli import emit
+    from ..synthesis import check_eps_rho, design
+
+    eps, rho = check_eps_rho(_number("eps")(args.eps), _number("rho")(args.rho))
+    r = design(eps, rho, criterion=args.criterion, delta=_number("delta")(args.delta), solver=args.solver)
+    emit(r.as_dict(), args.json, text=str(r))
+    return 0

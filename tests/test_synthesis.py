@@ -1,0 +1,159 @@
+"""LMI synthesis and certification (issue 3), cross-checked without trusting the solver.
+
+The independent checks here do not reuse :mod:`jaxsusp.verify`: (19) is checked in its
+Schur-complement form (17) after the test's own diagonal congruence, (23) as
+Y Q⁻¹ Yᵀ ≤ (u_lim/ε)²/ρ_p, and the H∞ norm by python-control's frequency response on a dense
+grid.
+"""
+
+import control
+import numpy as np
+import pytest
+
+from jaxsusp.controllers import PRESETS, load_gains
+from jaxsusp.errors import InputError, SolverError
+from jaxsusp.synthesis import (CRITERIA, DEFAULT_SCALING, CertifyProblem, DesignProblem,
+                               plant_data)
+
+D = plant_data()
+PAPER = (0.516, 3.98e-5)
+
+
+@pytest.fixture(scope="module")
+def dp():
+    return DesignProblem()
+
+
+@pytest.fixture(scope="module")
+def cp_():
+    return CertifyProblem()
+
+
+def schur17_max_eig(A, Q, Y, mu, gamma, eps):
+    """Largest eigenvalue of S·Σ·S, Σ the Schur complement (17) of (19); S = diag(Σ_ii)^-1/2."""
+    a, b = 0.5 * (1 + eps), (2 / (1 - eps)) ** 2
+    B1, B2, C = D.B1, D.B2, D.C
+    Sig = (A @ Q + Q @ A.T + a * (Y.T @ B2.T + B2 @ Y) + mu * B2 @ B2.T
+           + Y.T @ Y / (b * mu) + Q @ C.T @ C @ Q + B1 @ B1.T / gamma**2)
+    s = 1 / np.sqrt(np.abs(np.diag(Sig)))
+    return np.linalg.eigvalsh(s[:, None] * Sig * s[None, :]).max()
+
+
+def dense_hinf(Acl):
+    w = np.logspace(-3, 5, 40000)
+    sys = control.ss(Acl, D.B1, D.C, 0)
+    return np.abs(sys(1j * w)).ravel().max()
+
+
+def check_independently(r):
+    """Assert r's certificate and gains hold up without the package's own verifier."""
+    assert r.feasible and r.verified
+    K = np.asarray(r.K)
+    np.testing.assert_allclose(K @ r.Q, r.Y, rtol=1e-6, atol=1e-9 * np.abs(r.Y).max())
+    assert np.linalg.eigvalsh(r.Q / np.sqrt(np.outer(np.diag(r.Q), np.diag(r.Q)))).min() > 0
+    for i, A in enumerate(D.A):
+        Y = r.Y[i : i + 1]
+        assert schur17_max_eig(A, r.Q, Y, r.mu, r.gamma, r.eps) < 0
+        assert (Y @ np.linalg.solve(r.Q, Y.T)).item() <= (D.ulim / r.eps) ** 2 / r.rho * (1 + 1e-7)
+        for k in (r.eps, 1.0):  # every saturation slope of the sector [ε, 1]
+            Acl = A + k * D.B2 @ K[i : i + 1]
+            assert np.linalg.eigvals(Acl).real.max() < 0
+            assert dense_hinf(Acl) <= r.gamma * (1 + 1e-6)
+
+
+def test_paper_infeasible_point_has_no_verified_design(dp):
+    r = dp.design(0.5, 1e8)
+    assert not r.feasible and not r.verified and r.K is None
+    assert r.reason  # the solvers' answers are reported
+    with pytest.raises(SolverError):
+        r.gains_json()
+
+
+def test_paper24_is_certified_at_its_design_point(cp_):
+    K = load_gains("paper24")
+    r = cp_.certify(K[0], K[1], *PAPER)
+    check_independently(r)
+    assert 11.6 < r.gamma < 12.2  # SPEC §5 measured ≈ 11.9
+    np.testing.assert_array_equal(r.K, K)
+
+
+def test_paper24_not_certified_below_its_gamma(cp_):
+    """Certification is not vacuous: a much larger ρ_p (smaller ellipsoid allowance) fails."""
+    K = load_gains("paper24")
+    assert not cp_.certify(K[0], K[1], 0.516, 1.0).feasible
+
+
+@pytest.mark.parametrize("eps,rho", [PAPER, (0.9, 1e-5), (0.3, 1e-3)])
+def test_designs_verified_independently(dp, eps, rho):
+    r = dp.design(eps, rho)
+    check_independently(r)
+    assert r.criterion == "logdet"
+    assert r.gamma <= (1 + r.delta) * r.gamma_star * (1 + 1e-6)
+    assert 11.4 < r.gamma_star < 12.0
+
+
+def test_min_gamma_point_verified(dp):
+    r = dp.design(0.1, 1e-5, criterion="min_gamma")
+    check_independently(r)
+    assert r.gamma == r.gamma_star
+
+
+def test_scaling_invariance():
+    """The same γ* from two state scalings (the margins are fixed in original coordinates)."""
+    other = DEFAULT_SCALING * np.array([3, 3, 0.3, 3, 0.3, 3])
+    g1 = DesignProblem().design(*PAPER, criterion="min_gamma").gamma_star
+    g2 = DesignProblem(scaling=other).design(*PAPER, criterion="min_gamma").gamma_star
+    assert g1 == pytest.approx(g2, rel=1e-3)
+
+
+def test_problems_are_dpp(dp, cp_):
+    assert dp.stage1.is_dcp(dpp=True)
+    assert all(dp.stage2(c).is_dcp(dpp=True) for c in CRITERIA)
+    assert cp_.problem.is_dcp(dpp=True)
+
+
+def test_result_prints_and_serialises(dp, tmp_path):
+    r = dp.design(*PAPER)
+    text = str(r)
+    assert "gamma" in text and "K1" in text and "margins" in text
+    f = tmp_path / "g.json"
+    import json
+
+    f.write_text(json.dumps(r.gains_json()))
+    np.testing.assert_allclose(load_gains(str(f)), r.K)
+
+
+@pytest.mark.parametrize("eps,rho", [(0.0, 1e-5), (1.0, 1e-5), (-0.1, 1), (0.5, 0.0), (0.5, -1),
+                                     (float("nan"), 1), (0.5, float("inf")), ("x", 1)])
+def test_bad_eps_rho(dp, cp_, eps, rho):
+    with pytest.raises(InputError):
+        dp.design(eps, rho)
+    with pytest.raises(InputError):
+        cp_.certify(np.ones(6), np.ones(6), eps, rho)
+
+
+def test_bad_options(dp, cp_):
+    with pytest.raises(InputError):
+        dp.design(*PAPER, criterion="nope")
+    with pytest.raises(InputError):
+        dp.design(*PAPER, delta=-1)
+    with pytest.raises(InputError):
+        dp.design(*PAPER, solver="mosek")
+    with pytest.raises(InputError):
+        cp_.certify(np.ones(5), np.ones(6), *PAPER)
+    with pytest.raises(InputError):
+        DesignProblem(scaling=[1, 1, 1, 1, 1, 0])
+
+
+def test_default_design_rides_at_least_as_well_as_paper24(dp):
+    """The issue's target on road (25) over 5 s: RMS ≤ paper24's 0.615 m/s²."""
+    from jaxsusp.params import plant_params
+    from jaxsusp.roads import paper_road
+    from jaxsusp.simulate import simulate_batch
+
+    r = dp.design(*PAPER)
+    K = np.stack([r.K, load_gains("paper24")])
+    m = simulate_batch(plant_params(), K, paper_road(), 5.0)
+    assert bool(np.all(m.valid))
+    assert m.rms_accel[0] <= m.rms_accel[1] <= 0.616
+    assert PRESETS["paper24"]["eps"] == PAPER[0]
