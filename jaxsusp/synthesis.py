@@ -12,7 +12,9 @@ original coordinates.
 
 Two stages (SPEC §5: γ* is nearly flat in (ε, ρ_p) and the min-γ point rides badly):
 stage 1 minimises γ²; stage 2 keeps γ ≤ (1+δ)·γ* and picks the point by a ride criterion
-(see :mod:`jaxsusp.criteria`-style builders below, :data:`CRITERIA`).
+(:data:`CRITERIA`).  Default: max log det Q at δ = 0.1, the only one of five criteria that
+beat paper24 on road (25) (RMS 0.48 vs 0.61 m/s² at (0.516, 3.98e-5); h2 1.42, effort 1.70,
+margin 1.91, weighted 1.93, min-γ 1.93).
 """
 
 from __future__ import annotations
