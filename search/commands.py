@@ -207,7 +207,7 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
 
     bar = tqdm(total=len(eps) * len(log_rho), desc="grid", unit="pt", file=sys.stderr, dynamic_ncols=True)
     with SolvePool(args.executor, args.workers, args.scheduler, cfg.time_limit,
-                   warm_module="search.evaluate") as pool:
+                   warm_module="jaxsusp.synthesis") as pool:
         records = run_grid(eps, log_rho, pool, cfg.sim_setup(), out / "grid.csv",
                            options=_synth_options(args.synth),
                            on_chunk=lambda n, total: bar.update(n - bar.n))

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,24 +45,26 @@ def synthesize(eps: float, rho: float, **options) -> dict:
     from jaxsusp import synthesis
 
     res = synthesis.design(float(eps), float(rho), **options)
-    K = None
-    if getattr(res, "K1", None) is not None and getattr(res, "K2", None) is not None:
-        K = np.array([np.ravel(res.K1), np.ravel(res.K2)], dtype=float)
+    K = getattr(res, "K", None)
     gamma = getattr(res, "gamma", None)
+    status = str(getattr(res, "status", "") or "")
     return {
-        "feasible": bool(getattr(res, "feasible", False)),
-        "verified": bool(getattr(res, "verified", False)),
+        # "feasible": the solver found a point (verified or not); "infeasible" only if it says so
+        "feasible": "infeasible" not in status.lower() or bool(res.verified),
+        "verified": bool(res.verified),
         "gamma": float(gamma) if gamma is not None else math.nan,
-        "K": K,
+        "K": None if K is None else np.asarray(K, dtype=float).reshape(2, 6),
         "reason": str(getattr(res, "reason", "") or ""),
-        "status": str(getattr(res, "status", "") or ""),
+        "status": status,
     }
 
 
 def solve_task(synth, eps: float, rho: float, options: dict) -> dict:
     """Worker side: run ``synth`` and time it [s].  Exceptions propagate (the pool records them)."""
     t0 = time.perf_counter()
-    out = dict(synth(eps, rho, **options))
+    with warnings.catch_warnings():  # solver chatter; the result's reason says what matters
+        warnings.simplefilter("ignore")
+        out = dict(synth(eps, rho, **options))
     out["solve_time"] = time.perf_counter() - t0
     return out
 

@@ -45,12 +45,16 @@ class TaskFailure:
     reason: str
 
 
-def _forkserver(module: str | None):
-    """The forkserver context, preloading the task modules: the server is a fresh interpreter
-    (JAX's threads in this process are never forked) and a new worker is a cheap fork of it,
-    so that rebuilding a pool after a crash or a timeout costs little."""
+#: Modules the forkserver imports once, so that forked workers start fast.  Only libraries
+#: that do not start JAX's backend at import (jaxsusp does: its workers import it after the fork).
+PRELOAD = ("numpy", "scipy.linalg", "cvxpy", "clarabel", "scs", "jax", "equinox")
+
+
+def _forkserver():
+    """The forkserver context: the server is a fresh interpreter that imports :data:`PRELOAD`
+    (JAX's threads in this process are never forked), and a worker is a cheap fork of it."""
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["search.evaluate"] + ([module] if module else []))
+    ctx.set_forkserver_preload(list(PRELOAD))
     return ctx
 
 
@@ -96,7 +100,7 @@ class SolvePool:
 
     def _start(self) -> None:
         if self.kind == "local":
-            self._executor = ProcessPoolExecutor(self.workers, mp_context=_forkserver(self.warm_module))
+            self._executor = ProcessPoolExecutor(self.workers, mp_context=_forkserver())
         else:
             from distributed import Client
 

@@ -184,7 +184,7 @@ def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: Solve
         algo, records, gen = make_algorithm(cfg), [], 0
     own = pool is None
     if own and gen < cfg.generations:
-        pool = SolvePool(executor, workers, scheduler, cfg.time_limit, warm_module="search.evaluate").__enter__()
+        pool = SolvePool(executor, workers, scheduler, cfg.time_limit, warm_module="jaxsusp.synthesis").__enter__()
     try:
         done_here = 0
         while gen < cfg.generations and (stop_after is None or done_here < stop_after):
