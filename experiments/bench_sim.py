@@ -1,0 +1,116 @@
+"""Benchmark: design-simulations per second, batched JAX vs scipy solve_ivp one at a time.
+
+5 s of road (25), float64.  Gain sets: paper24 scaled by a factor in [0.9, 1.1] with 0.2 %
+element-wise noise (seeded); paper24 sits close to its stability margin, and ±2 %
+element-wise noise makes about 40 % of such sets unstable, which the simulator flags without
+integrating, which would flatter the throughput.  Prints a table,
+writes results/bench_sim.json; ``--json`` prints one JSON line; ``--quick`` for a short run.
+
+    python experiments/bench_sim.py [--quick] [--json] [--sizes 1 256 4096]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+import jaxsusp as js  # first: it sets up one XLA host device per core
+import jax
+import numpy as np
+
+from jaxsusp.reference import reference_simulate
+from jaxsusp.simulate_diffrax import run_adaptive
+
+
+def gain_sets(n: int, seed: int = 0) -> np.ndarray:
+    K0 = js.load_gains("paper24")
+    rng = np.random.default_rng(seed)
+    scale = 1 + 0.1 * rng.uniform(-1, 1, (n, 1, 1))
+    return K0[None] * scale * (1 + 0.002 * rng.standard_normal((n, 2, 6)))
+
+
+def timed(fn, repeats: int = 1):
+    fn()  # compile
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def bench_diffrax(p, road, K, duration):
+    """Tsit5 (adaptive, explicit), vmapped, same vector field: the diffrax alternative."""
+    n = int(round(duration / 1e-3))
+    fn = jax.jit(jax.vmap(lambda k: run_adaptive(p, js.FuzzyPDC(k), road, 1e-3, n, "tsit5", 1e-8, 1e-10)[0].rms_accel))
+    return timed(lambda: np.asarray(fn(jax.numpy.asarray(K))))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes, finishes in under a minute")
+    ap.add_argument("--json", action="store_true", help="print one JSON line")
+    ap.add_argument("--sizes", type=int, nargs="+")
+    ap.add_argument("--out", default="results/bench_sim.json")
+    args = ap.parse_args(argv)
+    sizes = args.sizes or ([1, 64, 256] if args.quick else [1, 256, 4096])
+    duration = 5.0
+    p, road = js.plant_params(), js.paper_road()
+    n_ref = 2 if args.quick else 4
+    Kref = gain_sets(max(n_ref, 1))[:n_ref]
+
+    t0 = time.perf_counter()
+    refs = [reference_simulate(p, "fuzzy", K, road, duration)[0]["rms_accel"] for K in Kref]
+    scipy_per_design = (time.perf_counter() - t0) / n_ref
+
+    rows = []
+    for n in sizes:
+        K, k = gain_sets(n), min(n, n_ref)
+        K[:k] = Kref[:k]  # the first members are the ones the reference integrated
+        secs, m = timed(lambda: js.simulate_batch(p, K, road, duration))
+        err = float(np.max(np.abs(m.rms_accel[:k] / np.asarray(refs[:k]) - 1)))
+        rows.append({"n": n, "seconds": secs, "designs_per_second": n / secs,
+                     "valid": int(np.sum(m.valid)), "max_rel_error_vs_scipy": err})
+    peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+    n_dfx = 16 if args.quick else 64
+    Kd, k = gain_sets(n_dfx), min(n_dfx, n_ref)
+    Kd[:k] = Kref[:k]
+    dsecs, drms = bench_diffrax(p, road, Kd, duration)
+    derr = float(np.max(np.abs(drms[:k] / np.asarray(refs[:k]) - 1)))
+
+    best = rows[-1]
+    result = {
+        "benchmark": "bench_sim",
+        "device": str(jax.devices()[0].platform), "n_devices": jax.local_device_count(),
+        "machine": platform.processor() or platform.machine(), "duration_s": duration,
+        "dtype": "float64", "rows": rows,
+        "scipy_seconds_per_design": scipy_per_design,
+        "diffrax_tsit5": {"n": n_dfx, "designs_per_second": n_dfx / dsecs, "max_rel_error_vs_scipy": derr},
+        "designs_per_second": best["designs_per_second"],
+        "speedup": best["designs_per_second"] * scipy_per_design,
+        "peak_rss_mb": peak_rss_mb, "peak_rss_at_n": best["n"],
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2))
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"scipy solve_ivp DOP853 (rtol 1e-10): {scipy_per_design:.2f} s per design")
+        print(f"{'N':>6} {'seconds':>9} {'designs/s':>10} {'speedup':>8} {'valid':>6} {'max rel err':>11}")
+        for r in rows:
+            print(f"{r['n']:>6} {r['seconds']:>9.3f} {r['designs_per_second']:>10.1f} "
+                  f"{r['designs_per_second'] * scipy_per_design:>8.0f} {r['valid']:>6} {r['max_rel_error_vs_scipy']:>11.2e}")
+        d = result["diffrax_tsit5"]
+        print(f"diffrax Tsit5 vmapped, N={d['n']}: {d['designs_per_second']:.1f} designs/s, max rel err {d['max_rel_error_vs_scipy']:.2e}")
+        print(f"peak RSS {peak_rss_mb:.0f} MB (process, after N={best['n']}); written {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
