@@ -42,8 +42,13 @@ class Trajectory(NamedTuple):
 
 
 @partial(jax.jit, static_argnames=("n_steps", "substeps", "record"))
-def _run(p: PlantParams, ctrl, road: Road, dt, n_steps: int, substeps: int, record: bool):
-    """One run from x(0) = 0: (Metrics, Trajectory or None).  Pure; vmap from outside."""
+def run_fixed_step(p: PlantParams, ctrl, road: Road, dt, n_steps: int, substeps: int, record: bool):
+    """One run from x(0) = 0 at a fixed RK4 step ``dt / substeps``: (Metrics, Trajectory or None).
+
+    Pure and differentiable (``jax.grad`` through the scan; wrap in ``jax.checkpoint`` for
+    long horizons); batch with ``jax.vmap`` from outside.  The caller picks ``substeps``
+    (:func:`jaxsusp.stepsize.substeps_for`): no stability check is made here.
+    """
     sys = system(p)
     h = dt / substeps
 
@@ -90,7 +95,7 @@ def simulate(
     if sub < 0:
         return _flagged_metrics((), FLAG_UNSTABLE), None
     if sub > 0:
-        return _run(p, ctrl, road, dt, n, sub, record)
+        return run_fixed_step(p, ctrl, road, dt, n, sub, record)
     metrics, xs, samples, _ = _run_implicit(p, ctrl, road, dt, n)
     return metrics, (Trajectory(dt * jnp.arange(1, n + 1), xs, samples) if record else None)
 
@@ -126,7 +131,7 @@ def _run_gains(p, K, road, dt, n_steps, substeps, road_batched, plant_batched) -
     def one(p, K, road):
         if substeps == 0:
             return run_adaptive(p, FuzzyPDC(K), road, dt, n_steps)[0]
-        return _run(p, FuzzyPDC(K), road, dt, n_steps, substeps, False)[0]
+        return run_fixed_step(p, FuzzyPDC(K), road, dt, n_steps, substeps, False)[0]
 
     fn = jax.vmap(one, in_axes=(None, 0, None))
     if road_batched:
