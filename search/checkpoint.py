@@ -101,6 +101,11 @@ def write_json(path: str | Path, obj) -> Path:
     return write_atomic(path, json.dumps(_nan_to_none(obj), indent=2, allow_nan=False) + "\n")
 
 
+def nan_to_none(v):
+    """``v`` with every non-finite float (nested in dicts, lists, arrays) replaced by None."""
+    return _nan_to_none(v)
+
+
 def _nan_to_none(v):
     if isinstance(v, dict):
         return {k: _nan_to_none(x) for k, x in v.items()}

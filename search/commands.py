@@ -18,7 +18,7 @@ from jaxsusp.cli import emit
 from jaxsusp.controllers import gains_json
 from jaxsusp.errors import InputError
 
-from .checkpoint import write_json
+from .checkpoint import nan_to_none, write_json
 from .executors import DEFAULT_TIME_LIMIT
 from .ga import DEFAULT_GENERATIONS, DEFAULT_POPULATION, EPS_BOUNDS, LOG_RHO_BOUNDS, SearchConfig
 
@@ -51,6 +51,10 @@ def register_search(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eps-range", type=float, nargs=2, default=EPS_BOUNDS, metavar=("LO", "HI"))
     p.add_argument("--log-rho-range", type=float, nargs=2, default=LOG_RHO_BOUNDS, metavar=("LO", "HI"))
+    p.add_argument("--max-force", type=_limit, default=800.0, metavar="N",
+                   help="rank only designs with max |F_a| <= N [N] (default 800: the T-S region, "
+                        "where the certificate holds; 'none' to disable)")
+    p.add_argument("--max-saturation", type=_limit, metavar="S", help="rank only designs saturating <= this share")
     p.add_argument("--out", metavar="DIR", help=f"run directory (default {DEFAULT_OUT})")
     p.add_argument("--resume", metavar="DIR", help="continue the run checkpointed in DIR")
     p.add_argument("--overwrite", action="store_true", help="start afresh in a DIR that holds a run")
@@ -68,6 +72,15 @@ def register_grid(sub) -> None:
     p.add_argument("--out", metavar="DIR", default="results/grid", help="output directory")
     _common(p)
     p.set_defaults(func=run_grid_cmd)
+
+
+def _limit(text: str) -> float | None:
+    if text.lower() == "none":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'none', got {text!r}") from None
 
 
 def _synth_options(items) -> dict:
@@ -88,7 +101,9 @@ def _config(args) -> SearchConfig:
         generations=args.generations, population=args.population, seed=args.seed,
         eps_bounds=tuple(args.eps_range), log_rho_bounds=tuple(args.log_rho_range),
         roads=tuple(args.road or ("paper",)), road_seed=args.road_seed, speed=args.speed,
-        duration=args.duration, stiff=args.stiff, synth_options=_synth_options(args.synth), time_limit=args.time_limit,
+        duration=args.duration, stiff=args.stiff, synth_options=_synth_options(args.synth),
+        time_limit=args.time_limit, limits={k: v for k, v in (("max_force", args.max_force),
+                                                               ("max_saturation", args.max_saturation)) if v is not None},
     ).validate()
 
 
@@ -107,7 +122,7 @@ def design_summary(r: dict) -> dict:
     return {"eps": r["eps"], "rho": r["rho"], "gamma": r["gamma"], "K1": r["K"][0].tolist(),
             "K2": r["K"][1].tolist(), "rms_accel": r["rms_accel"],
             "saturation_fraction": r["saturation_fraction"], "max_force": r["max_force"],
-            "certified": True}
+            "ts_violation": r["ts_violation"], "certified": True}
 
 
 def _progress_bar(total: int, start: int):
@@ -118,9 +133,9 @@ def _progress_bar(total: int, start: int):
     def update(gen: int, records: list[dict]) -> None:
         ok = [r for r in records if r["status"] == "ok"]
         best = min((r["rms_accel"] for r in ok), default=math.nan)
-        bar.update(1)
         bar.set_postfix(evals=len(records), feasible=f"{len(ok) / max(len(records), 1):.0%}",
-                        best_rms=f"{best:.4f}")
+                        best_rms=f"{best:.4f}", refresh=False)
+        bar.update(1)
 
     return bar, update
 
@@ -170,7 +185,7 @@ def run_search_cmd(args: argparse.Namespace) -> int:
         "started": started, "seconds_this_call": res.seconds, "evaluations": len(res.records),
         "generations_done": res.generations_done})
     plot_pareto(res.records, res.pareto, base, out / "pareto.png")
-    emit(result, args.json, _table(res, base))
+    emit(nan_to_none(result), args.json, _table(res, base))
     return 0
 
 
@@ -221,5 +236,5 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
     best = min(ok, key=lambda r: r["rms_accel"], default=None)
     result = {"cells": len(records), "counts": counts, "csv": str(out / "grid.csv"), "png": str(png),
               "best": design_summary(best) if best else None}
-    emit(result, args.json)
+    emit(nan_to_none(result), args.json)
     return 0

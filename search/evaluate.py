@@ -155,6 +155,21 @@ def evaluate_points(points: np.ndarray, pool: SolvePool, setup: SimSetup, synth=
     return records
 
 
+#: Limits a ranked design must respect: name -> (record metric, unit).
+LIMITS = {"max_force": ("max_force", "N"), "max_saturation": ("saturation_fraction", ""),
+          "max_deflection": ("max_deflection", "m")}
+
+
+def apply_limits(records: list[dict], limits: dict | None) -> None:
+    """Turn ``ok`` records that exceed a limit (e.g. ``{"max_force": 800}``) into
+    ``constrained``, reason stated; they are then ranked last like every unranked record."""
+    for name, bound in (limits or {}).items():
+        metric, unit = LIMITS[name]
+        for r in records:
+            if r["status"] == OK and r[metric] > bound:
+                r.update(status="constrained", reason=f"{metric} {r[metric]:.4g} {unit} > limit {bound:g} {unit}".replace("  ", " "))
+
+
 #: Objective value given to unranked records (pymoo needs finite numbers).
 PENALTY = 1e6
 

@@ -31,13 +31,13 @@ from jaxsusp.errors import InputError
 from jaxsusp.roads import make_road
 
 from .checkpoint import load_checkpoint, records_table, save_checkpoint, write_csv
-from .evaluate import OK, SimSetup, evaluate_points, objectives, synthesize
+from .evaluate import LIMITS, OK, SimSetup, apply_limits, evaluate_points, objectives, synthesize
 from .executors import DEFAULT_TIME_LIMIT, SolvePool
 
 EPS_BOUNDS = (0.01, 0.99)  #: default ε range of the GA
 LOG_RHO_BOUNDS = (-8.0, 2.0)  #: default log10 ρ_p range of the GA
-DEFAULT_POPULATION = 12
-DEFAULT_GENERATIONS = 8
+DEFAULT_POPULATION = 24  #: with 15 generations: ~4 min on a 2-core machine (measured)
+DEFAULT_GENERATIONS = 15
 
 
 @dataclass
@@ -56,6 +56,7 @@ class SearchConfig:
     dt: float = 1e-3  #: metric sample interval [s]
     stiff: str = "flag"  #: too-stiff designs: ``flag`` (ranked last) or ``implicit`` (slow)
     synth_options: dict = field(default_factory=dict)  #: keyword arguments of the synthesis
+    limits: dict = field(default_factory=dict)  #: e.g. {"max_force": 800.0}: see evaluate.LIMITS
     time_limit: float = DEFAULT_TIME_LIMIT  #: per solve [s]
 
     def validate(self) -> "SearchConfig":
@@ -76,6 +77,11 @@ class SearchConfig:
             make_road(r, seed=self.road_seed, speed=self.speed)  # raises InputError if unknown
         if not (self.duration > 0 and 0 < self.dt <= self.duration):
             raise InputError(f"need duration > 0 and 0 < dt <= duration, got {self.duration}, {self.dt}")
+        for name, v in self.limits.items():
+            if name not in LIMITS:
+                raise InputError(f"unknown limit {name!r}: use {', '.join(LIMITS)}")
+            if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
+                raise InputError(f"limit {name} must be a finite number >= 0, got {v!r}")
         if self.stiff not in ("flag", "implicit"):
             raise InputError(f"stiff must be flag or implicit, got {self.stiff!r}")
         if not self.time_limit > 0:
@@ -210,6 +216,7 @@ def _generation(algo: NSGA2, pool: SolvePool, cfg: SearchConfig, synth, gen: int
     pop = algo.ask()
     X = pop.get("X")
     recs = evaluate_points(decode(X), pool, cfg.sim_setup(), synth, cfg.synth_options)
+    apply_limits(recs, cfg.limits)
     F, G = objectives(recs)
     Evaluator().eval(StaticProblem(algo.problem, F=F, G=G), pop)
     algo.tell(infills=pop)

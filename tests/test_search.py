@@ -149,3 +149,38 @@ def test_cli_input_errors(tmp_path, capsys):
     assert main(["grid", "--n-eps", "0"]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.count("\n") == 4
+
+
+def test_limits_turn_designs_constrained():
+    from search.evaluate import apply_limits
+
+    recs = [{"status": "ok", "max_force": 900.0}, {"status": "ok", "max_force": 700.0},
+            {"status": "infeasible", "max_force": math.nan}]
+    apply_limits(recs, {"max_force": 800.0})
+    assert [r["status"] for r in recs] == ["constrained", "ok", "infeasible"]
+    assert "max_force 900 N > limit 800 N" in recs[0]["reason"]
+    with pytest.raises(InputError, match="unknown limit"):
+        SearchConfig(limits={"max_speed": 1.0}).validate()
+
+
+def test_cli_search_end_to_end_with_the_real_synthesis(tmp_path, capsys):
+    """The wiring: real LMI synthesis, files of the run directory, the JSON contract."""
+    import json
+
+    from jaxsusp.cli import main
+
+    out = tmp_path / "run"
+    argv = ["search", "--generations", "1", "--population", "4", "--duration", "0.5",
+            "--workers", "2", "--out", str(out), "--json"]
+    assert main(argv) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["evaluations"] == 4 and isinstance(res["pareto"], list)
+    for name in ("designs.csv", "checkpoint.pkl", "metadata.json", "pareto.png"):
+        assert (out / name).is_file(), name
+    if res["best"] is not None:
+        assert res["best"]["certified"] and len(res["best"]["K1"]) == 6
+        best = json.loads((out / "best.json").read_text())
+        assert load_gains(str(out / "best.json")).shape == (2, 6) and best["eps"] == res["best"]["eps"]
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["seed"] == 0 and meta["versions"]["pymoo"]
+    assert main(argv) == 2  # the directory holds a run now
