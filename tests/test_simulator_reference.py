@@ -47,7 +47,8 @@ def test_iso_road_matches_reference(plant, reference, controller, gains):
 def test_bump_road_matches_reference(plant, reference):
     bump = js.bump_road(height=0.03, length=1.0, speed=10.0, start=0.2)
     K = js.load_gains("paper24")
-    ref, _ = reference(("bump",), plant, "fuzzy", K, bump, duration=1.5)
+    # A hard bump: saturation, |F_a| near P_s·A_s, h clipped.  rtol 1e-9 (1e-10 costs 20×).
+    ref, _ = reference(("bump",), plant, "fuzzy", K, bump, duration=1.5, rtol=1e-9, atol=1e-11)
     ours, _ = js.simulate(plant, js.FuzzyPDC(K), bump, duration=1.5)
     _compare(ours, ref)
 
