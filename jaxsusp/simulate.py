@@ -41,21 +41,22 @@ class Trajectory(NamedTuple):
     sample: Sample
 
 
-@partial(jax.jit, static_argnames=("n_steps", "substeps", "record"))
-def run_fixed_step(p: PlantParams, ctrl, road: Road, dt, n_steps: int, substeps: int, record: bool):
+def rollout(p: PlantParams, ctrl, road: Road, dt, n_steps: int, substeps, record: bool):
     """One run from x(0) = 0 at a fixed RK4 step ``dt / substeps``: (Metrics, Trajectory or None).
 
-    Pure and differentiable (``jax.grad`` through the scan; wrap in ``jax.checkpoint`` for
-    long horizons); batch with ``jax.vmap`` from outside.  The caller picks ``substeps``
-    (:func:`jaxsusp.stepsize.substeps_for`): no stability check is made here.
+    Pure; batch with ``jax.vmap`` from outside.  ``substeps`` may be a Python int (unrolled,
+    differentiable by ``jax.grad``) or a traced integer (one compiled program serves every
+    substep count, forward only).  The caller picks it (:func:`jaxsusp.stepsize.substeps_for`):
+    no stability check is made here.
     """
     sys = system(p)
     h = dt / substeps
+    unroll = {"unroll": min(substeps, 8)} if isinstance(substeps, int) else {}
 
     def sample_interval(carry, k):
         x, acc = carry
         t0 = k * dt
-        x = jax.lax.fori_loop(0, substeps, lambda j, x: step(sys, ctrl, road, x, t0 + j * h, h), x, unroll=min(substeps, 8))
+        x = jax.lax.fori_loop(0, substeps, lambda j, x: step(sys, ctrl, road, x, t0 + j * h, h), x, **unroll)
         s = observe(sys, ctrl, road, x, t0 + dt)
         return (x, accumulate(acc, s)), ((x, s) if record else None)
 
@@ -66,6 +67,11 @@ def run_fixed_step(p: PlantParams, ctrl, road: Road, dt, n_steps: int, substeps:
         return metrics, None
     t = dt * jnp.arange(1, n_steps + 1)
     return metrics, Trajectory(t, ys[0], ys[1])
+
+
+#: :func:`rollout` compiled with a static substep count: differentiable (wrap the loss in
+#: ``jax.checkpoint`` for long horizons).
+run_fixed_step = jax.jit(rollout, static_argnames=("n_steps", "substeps", "record"))
 
 
 def substeps_of(p: PlantParams, ctrl, dt: float) -> int:
@@ -124,14 +130,24 @@ def _shard(K: np.ndarray):
     return jax.device_put(jnp.asarray(K), NamedSharding(mesh, PartitionSpec("batch")))
 
 
-@partial(jax.jit, static_argnames=("n_steps", "substeps", "road_batched", "plant_batched"))
-def _run_gains(p, K, road, dt, n_steps, substeps, road_batched, plant_batched) -> Metrics:
-    """vmap over gains (and roads, plants) of one run; ``substeps == 0``: implicit solver."""
+#: Groups at least this large compile with a static (unrolled) substep count: 10–30 % faster
+#: per step, worth a compilation; smaller groups share one program with a traced count.
+STATIC_GROUP = 256
+
+
+@partial(jax.jit, static_argnames=("n_steps", "static_substeps", "implicit", "road_batched", "plant_batched"))
+def _run_gains(p, K, road, dt, n_steps, substeps, static_substeps, implicit, road_batched, plant_batched) -> Metrics:
+    """vmap over gains (and roads, plants) of one run, RK4 or the implicit solver.
+
+    ``substeps`` is traced unless ``static_substeps`` is given: a genetic algorithm's small
+    groups with varying substep counts then reuse one program per bucket size.
+    """
 
     def one(p, K, road):
-        if substeps == 0:
+        if implicit:
             return run_adaptive(p, FuzzyPDC(K), road, dt, n_steps)[0]
-        return run_fixed_step(p, FuzzyPDC(K), road, dt, n_steps, substeps, False)[0]
+        sub = substeps if static_substeps is None else static_substeps
+        return rollout(p, FuzzyPDC(K), road, dt, n_steps, sub, False)[0]
 
     fn = jax.vmap(one, in_axes=(None, 0, None))
     if road_batched:
@@ -192,7 +208,9 @@ def simulate_batch(
         idx = np.flatnonzero(sub == s)
         size = _bucket(idx.size, jax.local_device_count())
         padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
-        m = _run_gains(p, _shard(K[padded]), road, dt, n, int(s), road_batched, plant_batched)
+        static = int(s) if size >= STATIC_GROUP else None
+        m = _run_gains(p, _shard(K[padded]), road, dt, n, jnp.asarray(max(int(s), 1)), static,
+                       bool(s == 0), road_batched, plant_batched)
         for field, arr in zip(out, m):
             field[..., idx] = np.asarray(arr)[..., : idx.size]
     return Metrics(*out)
