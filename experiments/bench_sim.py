@@ -56,12 +56,14 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes, finishes in under a minute")
     ap.add_argument("--json", action="store_true", help="print one JSON line")
     ap.add_argument("--sizes", type=int, nargs="+")
+    ap.add_argument("--duration", type=float, default=5.0, help="horizon [s] (default 5)")
+    ap.add_argument("--n-ref", type=int, help="designs integrated by scipy (default 4, quick 2)")
     ap.add_argument("--out", default="results/bench_sim.json")
     args = ap.parse_args(argv)
     sizes = args.sizes or ([1, 64, 256] if args.quick else [1, 256, 4096])
-    duration = 5.0
+    duration = args.duration
     p, road = js.plant_params(), js.paper_road()
-    n_ref = 2 if args.quick else 4
+    n_ref = args.n_ref or (2 if args.quick else 4)
     Kref = gain_sets(max(n_ref, 1))[:n_ref]
 
     t0 = time.perf_counter()

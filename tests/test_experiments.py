@@ -26,7 +26,8 @@ def test_paper_script_writes_every_figure_and_table(tmp_path):
 
 def test_bench_sim_quick_json_line(tmp_path):
     out = tmp_path / "bench.json"
-    r = subprocess.run([sys.executable, str(ROOT / "experiments" / "bench_sim.py"), "--json", "--sizes", "1", "8", "--out", str(out)],
+    r = subprocess.run([sys.executable, str(ROOT / "experiments" / "bench_sim.py"), "--json", "--sizes", "1", "8",
+                        "--duration", "1", "--n-ref", "1", "--out", str(out)],
                        capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     line = json.loads(r.stdout.strip().splitlines()[-1])
