@@ -69,6 +69,8 @@ def register_grid(sub) -> None:
     p.add_argument("--eps-range", type=float, nargs=2, default=None, metavar=("LO", "HI"))
     p.add_argument("--log-rho-range", type=float, nargs=2, default=None, metavar=("LO", "HI"))
     p.add_argument("--search", metavar="DIR", help="overlay the Pareto set of this search run")
+    p.add_argument("--max-force", type=_limit, default=800.0, metavar="N",
+                   help="'best' only among cells with max |F_a| <= N [N] (default 800; 'none')")
     p.add_argument("--out", metavar="DIR", default="results/grid", help="output directory")
     _common(p)
     p.set_defaults(func=run_grid_cmd)
@@ -232,9 +234,11 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
     counts: dict[str, int] = {}
     for r in records:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
-    ok = [r for r in records if r["status"] == "ok"]
+    # The map shows every cell; "best" respects the force limit, as the search's ranking does.
+    ok = [r for r in records if r["status"] == "ok"
+          and (args.max_force is None or r["max_force"] <= args.max_force)]
     best = min(ok, key=lambda r: r["rms_accel"], default=None)
     result = {"cells": len(records), "counts": counts, "csv": str(out / "grid.csv"), "png": str(png),
-              "best": design_summary(best) if best else None}
+              "best": design_summary(best) if best else None, "best_max_force_limit": args.max_force}
     emit(nan_to_none(result), args.json)
     return 0
