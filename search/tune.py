@@ -1,30 +1,26 @@
 """Gradient-based gain tuning that stays certified (issue 6, SPEC §5).
 
 Method: projected Adam in the LMI variables.  The certified set of (19), (23) is convex in
-(Q, Y1, Y2, μ, γ²) at fixed (ε, ρ_p) but not in K, so the optimiser moves (Q, Y) and the loss
-sees K_i = Y_i Q⁻¹.  After every Adam step the point is projected back onto the LMI set
-(a cvxpy problem: min ‖(Q, Y) − target‖_F s.t. (19), (23), Q ≻ 0, γ² ≤ budget²), and the
-step is accepted only if
+(Q, Y1, Y2, μ, γ²) at fixed (ε, ρ_p), not in K (K-space backtracking stalls, SPEC §5), so
+Adam moves (Q, Y), the loss sees K_i = Y_i Q⁻¹, and each step is projected back onto the set
+(cvxpy: min weighted ‖(Q, Y) − target‖² s.t. (19), (23), Q ≻ 0, γ² ≤ budget², weighted by
+Adam's preconditioner so that the projected step stays a descent direction).  A step is kept
+only if the projection's certificate passes :func:`jaxsusp.verify.verify_certificate`
+(Clarabel, then SCS at tight tolerance; never a solver status), the gains pass
+:func:`jaxsusp.synthesis.certify` within the budget, :func:`jaxsusp.stepsize.substeps_for`
+can integrate them, and the training loss did not rise (else it is retracted and the same
+direction retried at half length).  No certified point after ``max_halvings``: step skipped.
 
-1. the projection's certificate passes :func:`jaxsusp.verify.verify_certificate` (never a
-   solver status: Clarabel first, SCS at tight tolerance as fallback), and
-2. the new gains pass :func:`jaxsusp.synthesis.certify` with γ within the budget, and
-3. :func:`jaxsusp.stepsize.substeps_for` can integrate them with the fixed-step path.
+Coordinates: s = sqrt(diag Q₀) [state units] at the start certificate, Q̂ = Q/(s sᵀ) (unit
+diagonal), Ŷ = Y/(c_y·s), c_y = rms(Y₀/s); K = c_y·Ŷ Q̂⁻¹/s.  The projection SDP is posed in
+x = diag(s)·x̃ too: in the synthesis' default scaling its weighted objective spanned ~1e9 and
+Clarabel's "optimal" projections moved a feasible point by 0.1 (in Q̂ units); here by 1e-5.
 
-A rejected step is retried at half its length (from the same accepted point), up to
-``max_halvings`` times, then skipped.  K-space backtracking (SPEC §5) stalls at ~3 % gain.
-
-Coordinates.  (Q, Y) are normalised at the start point so that Adam's per-entry steps mean
-the same everywhere: s = sqrt(diag Q₀) [state units], Q̂ = Q / (s sᵀ) (unit diagonal at the
-start), Ŷ = Y / (c_y·s) with c_y = rms(Y₀/s).  Then K = c_y·Ŷ Q̂⁻¹ / s.  The projection uses
-the same norm (‖Q̂ − Q̂ₜ‖² + ‖Ŷ − Ŷₜ‖²), posed on the synthesis' scaled variables so the SDP
-is as well conditioned as the design itself.
-
-Loss (per road, one vmapped call over the training set): RMS sprung acceleration [m/s²]
-plus w_sat·mean(relu(|u| − u_thr)/u_lim)² + w_force·mean(relu(|F_a| − F_thr)/800 N)²
-+ w_defl·mean(relu(|x1| − d_thr)/rattle)², thresholds at (1 − margin)× each limit so that the
-tuned point stays inside the hard limits; averaged over roads.  The rollout is a scan of
-``jax.checkpoint``-ed chunks of ~sqrt(n) samples, so reverse-mode memory grows like sqrt(n).
+Loss (one vmapped call over the training roads, averaged): RMS sprung acceleration [m/s²]
++ w_sat·mean(relu(|u| − u_thr)/u_lim)² + w_force·mean(relu(|F_a| − F_thr)/800 N)²
++ w_defl·mean(relu(|x1| − d_thr)/rattle)², thresholds at (1 − margin) × each limit.  The
+rollout is a scan of ``jax.checkpoint``-ed blocks of ~sqrt(n) samples: reverse-mode memory
+grows like sqrt(n) (XLA temp 0.44 MB at 5 s, 1.0 MB at 20 s; 38 and 151 MB without).
 """
 
 from __future__ import annotations
@@ -63,8 +59,8 @@ _G_UNBOUNDED = 1e6
 class Weights:
     """Penalty weights and limits of the loss (dimensionless weights; SI limits)."""
 
-    sat: float = 100.0  #: on (|u| beyond the voltage threshold / u_lim)²
-    force: float = 100.0  #: on (|F_a| beyond the force threshold / F_region)²
+    sat: float = 1000.0  #: on (|u| beyond the voltage threshold / u_lim)²
+    force: float = 1000.0  #: on (|F_a| beyond the force threshold / F_region)²
     defl: float = 100.0  #: on (|x1| beyond the deflection threshold / rattle)²
     rattle: float = 0.05  #: suspension travel limit [m]
     margin: float = 0.05  #: penalties start at (1 − margin) × each limit
@@ -135,8 +131,12 @@ class Coords:
 
     def gains(self, X: dict):
         """Gains K (2, 6) [V per SI state unit] from params (jnp, differentiable)."""
-        Qh = 0.5 * (X["Q"] + X["Q"].T)
-        return self.c_y * jnp.linalg.solve(Qh, X["Y"].T).T / jnp.asarray(self.s)[None, :]
+        return _gains(X, jnp.asarray(self.s), self.c_y)
+
+
+def _gains(X, s, c_y):
+    """K = c_y·Ŷ Q̂⁻¹ / s, Q̂ symmetrised (the gradient w.r.t. Q̂ is then symmetric)."""
+    return c_y * jnp.linalg.solve(0.5 * (X["Q"] + X["Q"].T), X["Y"].T).T / s[None, :]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -186,7 +186,7 @@ def rollout_terms(p: PlantParams, K, road: Road, dt: float, n_steps: int, subste
 
 
 def _loss(X, coords_s, c_y, p, roads, dt, n_steps, substeps, w: Weights, chunk):
-    K = c_y * jnp.linalg.solve(0.5 * (X["Q"] + X["Q"].T), X["Y"].T).T / coords_s[None, :]
+    K = _gains(X, coords_s, c_y)
     terms = jax.vmap(lambda r: rollout_terms(p, K, r, dt, n_steps, substeps, w, chunk))(roads)
     rms = jnp.sqrt(terms[:, 0] + 1e-18)  # the floor keeps d sqrt finite at a = 0
     per_road = rms + w.sat * terms[:, 1] + w.force * terms[:, 2] + w.defl * terms[:, 3]
@@ -195,7 +195,6 @@ def _loss(X, coords_s, c_y, p, roads, dt, n_steps, substeps, w: Weights, chunk):
 
 _value_and_grad = jax.jit(jax.value_and_grad(_loss, has_aux=True),
                           static_argnames=("dt", "n_steps", "substeps", "w", "chunk"))
-_value = jax.jit(_loss, static_argnames=("dt", "n_steps", "substeps", "w", "chunk"))
 
 
 class Objective:
@@ -217,9 +216,6 @@ class Objective:
     def value_and_grad(self, X, substeps):
         """((loss, rms per road (R,)), grads like X)."""
         return _value_and_grad(X, **self._args(substeps))
-
-    def value(self, X, substeps):
-        return _value(X, **self._args(substeps))
 
 
 # ---------------------------------------------------------------------------------------------
