@@ -115,6 +115,17 @@ def force_limit(p: PlantParams) -> float:
     return p.Ps * p.As
 
 
+def parse_finite(text: str, what: str) -> float:
+    """``text`` as a finite float; :class:`InputError` naming ``what`` otherwise."""
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        raise InputError(f"{what}: {text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise InputError(f"{what} must be finite, got {text}")
+    return v
+
+
 def parse_assignments(items: list[str] | None) -> dict[str, float]:
     """Parse CLI ``NAME=VALUE`` strings; raise :class:`InputError` on malformed ones."""
     out: dict[str, float] = {}
@@ -123,11 +134,5 @@ def parse_assignments(items: list[str] | None) -> dict[str, float]:
         name = name.strip()
         if not sep or not name:
             raise InputError(f"--set expects NAME=VALUE, got {item!r}")
-        try:
-            v = float(value)
-        except ValueError:
-            raise InputError(f"--set {name}: {value!r} is not a number") from None
-        if not math.isfinite(v):
-            raise InputError(f"--set {name}: value must be finite, got {value}")
-        out[name] = v
+        out[name] = parse_finite(value, f"--set {name}")
     return out

@@ -7,22 +7,11 @@ result (exit 0, ``"feasible": false`` and the solver's reason), bad input exit 2
 
 from __future__ import annotations
 
-import math
-
 
 def _number(name: str):
-    def parse(text: str) -> float:
-        from ..errors import InputError
+    from ..params import parse_finite
 
-        try:
-            v = float(text)
-        except ValueError:
-            raise InputError(f"--{name}: {text!r} is not a number") from None
-        if not math.isfinite(v):
-            raise InputError(f"--{name} must be finite, got {text}")
-        return v
-
-    return parse
+    return lambda text: parse_finite(text, f"--{name}")
 
 
 def register(subparsers) -> None:
