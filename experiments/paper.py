@@ -27,7 +27,7 @@ ROAD = "road (25)"
 TABLE_COLUMNS = ("rms_accel", "peak_accel", "rms_zs", "peak_zs", "max_deflection", "rms_tyre_load",
                  "max_force", "max_voltage", "saturation_fraction", "ts_violation", "valid")
 #: Result files of the tool's own designs, used when present: label -> (path, eps, rho).
-OWN_DESIGNS = {"search": Path("results/search/best.json"), "tuned": Path("results/tune/tuned.json")}
+OWN_DESIGNS = {"search": Path("results/search/best.json"), "tuned": Path("results/tune/paper24/gains.json")}
 
 
 def own_designs() -> dict[str, np.ndarray]:
