@@ -19,16 +19,11 @@ import jaxsusp as js
 from jaxsusp.cli import main as cli
 from jaxsusp.plotting import plot_time_histories
 from jaxsusp.synthesis import certify
+from search.checkpoint import write_json
 
 SEARCH = Path("results/search")
 OUT = Path("results/demo")
 COLUMNS = ("rms_accel", "peak_accel", "rms_zs", "max_force", "max_voltage", "saturation_fraction", "valid")
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
 
 
 def refine(best: dict, steps: int) -> dict | None:
@@ -59,8 +54,8 @@ def main(argv=None) -> int:
     best = json.loads((SEARCH / "best.json").read_text())
     tuned = refine(best, steps=int(argv[0]) if argv else 40)
     if tuned is not None:
-        write_json_atomic(SEARCH / "best_search.json", best)
-        write_json_atomic(SEARCH / "best.json", tuned)
+        write_json(SEARCH / "best_search.json", best)
+        write_json(SEARCH / "best.json", tuned)
     p, road = js.plant_params(), js.paper_road()
     rows = {"passive": js.Passive(), "skyhook": js.Skyhook(), "paper24": js.make_controller("fuzzy", "paper24"),
             "search": js.FuzzyPDC(js.load_gains(str(SEARCH / "best_search.json" if tuned else SEARCH / "best.json")))}
@@ -72,7 +67,7 @@ def main(argv=None) -> int:
         table[label], runs[label] = m.to_dict(), traj
     OUT.mkdir(parents=True, exist_ok=True)
     plot_time_histories(runs, p, OUT / "time_histories.png", title="road (25), 5 s")
-    write_json_atomic(OUT / "metrics.json", table)
+    write_json(OUT / "metrics.json", table)
     print(f"\n{'road (25), 5 s':<14}" + "".join(f"{c:>20}" for c in COLUMNS))
     for label, row in table.items():
         print(f"{label:<14}" + "".join(f"{str(row[c]):>20}" if isinstance(row[c], bool) else f"{row[c]:>20.4g}" for c in COLUMNS))

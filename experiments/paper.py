@@ -26,6 +26,8 @@ from jaxsusp.plotting import color
 ROAD = "road (25)"
 TABLE_COLUMNS = ("rms_accel", "peak_accel", "rms_zs", "peak_zs", "max_deflection", "rms_tyre_load",
                  "max_force", "max_voltage", "saturation_fraction", "ts_violation", "valid")
+#: The plant of every run here (SPEC §1 defaults); limits and T-S bounds in figures come from it.
+PLANT = js.plant_params()
 #: Result files of the tool's own designs, used when present: label -> (path, eps, rho).
 OWN_DESIGNS = {"search": Path("results/search/best.json"), "tuned": Path("results/tune/paper24/gains.json")}
 
@@ -48,7 +50,7 @@ def own_designs() -> dict[str, np.ndarray]:
 
 
 def simulate_all(duration: float) -> tuple[dict, dict]:
-    p, road = js.plant_params(), js.paper_road()
+    p, road = PLANT, js.paper_road()
     ctrls = {"passive": js.Passive(), "skyhook": js.Skyhook()}
     ctrls.update({n: js.make_controller("fuzzy", n) for n in ("paper24", "paper26", "paper27")})
     ctrls.update({n: js.FuzzyPDC(K) for n, K in own_designs().items()})
@@ -62,7 +64,7 @@ def simulate_all(duration: float) -> tuple[dict, dict]:
 def _series(tr, name):
     s = tr.sample
     return {"accel": s.accel, "zs": 1e3 * np.asarray(s.zs), "force": s.force,
-            "voltage": np.clip(np.asarray(s.voltage), -2.5, 2.5), "raw_voltage": s.voltage,
+            "voltage": np.clip(np.asarray(s.voltage), -PLANT.ulim, PLANT.ulim), "raw_voltage": s.voltage,
             "f": s.f, "h1": s.h1}[name]
 
 
@@ -97,11 +99,13 @@ def figure(path, trajs, labels, panels, title):
 
 def write_figures(out: Path, trajs: dict) -> list[Path]:
     base = ["passive", "skyhook", "paper24"]
-    u, fb = [(2.5, "+u_lim"), (-2.5, "−u_lim")], [(2800, "f_min"), (3600, "f_max")]
+    u = [(PLANT.ulim, "+u_lim"), (-PLANT.ulim, "−u_lim")]
+    fb = [(PLANT.fmin, "f_min"), (PLANT.fmax, "f_max")]
+    ts = [(PLANT.force_region, "T-S bound"), (-PLANT.force_region, "")]
     specs = [
         ("fig03_acceleration.png", base, [("accel", "sprung acceleration [m/s²]", [])], "Fig. 3"),
         ("fig04_displacement.png", base, [("zs", "sprung displacement [mm]", [])], "Fig. 4"),
-        ("fig05_force.png", base, [("force", "actuator force [N]", [(800, "T-S bound"), (-800, "")])], "Fig. 5"),
+        ("fig05_force.png", base, [("force", "actuator force [N]", ts)], "Fig. 5"),
         ("fig06_voltage.png", ["paper24"], [("voltage", "valve voltage [V]", u)], "Fig. 6"),
         ("fig07_nonlinearity.png", ["paper24"], [("f", "f(x5, x6) [√Pa]", fb)], "Fig. 7"),
         ("fig08_membership.png", ["paper24"], [("h1", "membership grade h1, h2 [-]", [])], "Fig. 8"),
@@ -122,6 +126,7 @@ def claims(m: dict) -> list[dict]:
     z = {k: m[k]["rms_zs"] for k in ("skyhook", "paper24", "paper26", "paper27")}
     zp = {k: m[k]["peak_zs"] for k in ("skyhook", "paper24", "paper26", "paper27")}
     p24, p26, p27 = m["paper24"], m["paper26"], m["paper27"]
+    ulim, fmin, fmax = PLANT.ulim, PLANT.fmin, PLANT.fmax
     return [
         row("(24) gives lower sprung acceleration than skyhook, skyhook lower than passive",
             a["paper24"] < a["skyhook"] < a["passive"],
@@ -134,8 +139,8 @@ def claims(m: dict) -> list[dict]:
             z["paper26"] > z["skyhook"],
             f"RMS z_s paper26 {1e3 * z['paper26']:.2f} vs skyhook {1e3 * z['skyhook']:.2f} mm"),
         row("(26) keeps the voltage well inside the limit",
-            p26["max_voltage"] < 0.8 * 2.5 and p26["saturation_fraction"] == 0,
-            f"max abs(u) {p26['max_voltage']:.2f} V of 2.5 V, saturated {100 * p26['saturation_fraction']:.1f} % of the time"),
+            p26["max_voltage"] < 0.8 * ulim and p26["saturation_fraction"] == 0,
+            f"max abs(u) {p26['max_voltage']:.2f} V of {ulim:g} V, saturated {100 * p26['saturation_fraction']:.1f} % of the time"),
         row("(27) performs close to skyhook (sprung displacement)",
             abs(z["paper27"] / z["skyhook"] - 1) < 0.25,
             f"RMS z_s paper27 {1e3 * z['paper27']:.2f} vs skyhook {1e3 * z['skyhook']:.2f} mm "
@@ -145,10 +150,10 @@ def claims(m: dict) -> list[dict]:
             f"max abs(u) {p27['max_voltage']:.2f} V, saturated {100 * p27['saturation_fraction']:.1f} % of the time",
             "" if p27["saturation_fraction"] > 0.1 else
             f"our simulation of (27) on road (25) never reaches u_lim: saturating would take "
-            f"{2.5 / p27['max_voltage']:.2f}x the voltage we compute; the paper's Fig. 10 shows heavy "
+            f"{ulim / p27['max_voltage']:.2f}x the voltage we compute; the paper's Fig. 10 shows heavy "
             f"saturation, which our model of SPEC §1 does not reproduce (model not bent to fit)"),
-        row("with (24), f stays inside [2800, 3600]",
-            2800 <= p24["f_min"] and p24["f_max"] <= 3600,
+        row(f"with (24), f stays inside [{fmin:g}, {fmax:g}]",
+            fmin <= p24["f_min"] and p24["f_max"] <= fmax,
             f"f in [{p24['f_min']:.0f}, {p24['f_max']:.0f}]"),
         row("with (24), both memberships move",
             p24["h1_max"] - p24["h1_min"] > 0.2,

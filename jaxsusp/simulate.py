@@ -30,7 +30,7 @@ from .metrics import (
 )
 from .params import PlantParams
 from .roads import Road
-from .simulate_diffrax import run_adaptive
+from .simulate_diffrax import run_adaptive, run_adaptive_jit
 from .stepsize import substeps_for
 
 class Trajectory(NamedTuple):
@@ -102,15 +102,12 @@ def simulate(
         return _flagged_metrics((), FLAG_UNSTABLE), None
     if sub > 0:
         return run_fixed_step(p, ctrl, road, dt, n, sub, record)
-    metrics, xs, samples, _ = _run_implicit(p, ctrl, road, dt, n)
+    metrics, xs, samples, _ = run_adaptive_jit(p, ctrl, road, dt, n)
     return metrics, (Trajectory(dt * jnp.arange(1, n + 1), xs, samples) if record else None)
 
 
-_run_implicit = jax.jit(run_adaptive, static_argnames=("n_steps", "solver", "max_steps"))
-
-
-def _flagged_metrics(shape, flags: int) -> Metrics:
-    """NaN metrics for members that are not integrated."""
+def _flagged_metrics(shape, flags) -> Metrics:
+    """NaN metrics for members that are not integrated; ``flags`` broadcasts to ``shape``."""
     nan = np.full(shape, np.nan)
     return Metrics(*([nan] * 14), valid=np.zeros(shape, bool), flags=np.full(shape, flags))
 
@@ -205,8 +202,7 @@ def simulate_batch(
     lead += (_leading(road),) if road_batched else ()
     finite = np.all(np.isfinite(K), axis=(1, 2))
     flags = np.select([~finite, sub < 0, sub == 0], [FLAG_NONFINITE, FLAG_UNSTABLE, FLAG_TOO_STIFF], 0)
-    out = [np.array(v) for v in _flagged_metrics(lead + (K.shape[0],), 0)]
-    out[-1][...] = flags
+    out = [np.array(v) for v in _flagged_metrics(lead + (K.shape[0],), flags)]
     groups = np.unique(sub[(sub > 0) | ((sub == 0) & (stiff == "implicit"))])
     pending = []  # dispatch every chunk first (JAX runs them asynchronously), then collect
     for s in groups:

@@ -42,7 +42,8 @@ def run_adaptive(p, ctrl, road, dt, n_steps: int, solver: str = "kvaerno5", rtol
     return metrics, sol.ys, samples, sol.stats["num_steps"]
 
 
-_run = jax.jit(run_adaptive, static_argnames=("n_steps", "solver", "max_steps"))
+#: :func:`run_adaptive` compiled (the one-run entry point of this module and of ``simulate``).
+run_adaptive_jit = jax.jit(run_adaptive, static_argnames=("n_steps", "solver", "max_steps"))
 
 
 def simulate_diffrax(
@@ -53,5 +54,5 @@ def simulate_diffrax(
     n = check_horizon(duration, dt)
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}: use one of {', '.join(SOLVERS)}")
-    metrics, _, _, steps = _run(p, ctrl, road, dt, n, solver, rtol, atol, max_steps)
+    metrics, _, _, steps = run_adaptive_jit(p, ctrl, road, dt, n, solver, rtol, atol, max_steps)
     return metrics, steps

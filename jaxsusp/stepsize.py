@@ -19,7 +19,8 @@ import numpy as np
 from .model import input_matrix, membership, state_matrix
 from .params import PlantParams
 
-#: Largest substep count the fixed-step path accepts; stiffer designs are flagged.
+#: Largest substep count the fixed-step path accepts; stiffer designs go to the implicit
+#: solver (or are flagged, with ``simulate_batch(..., stiff="flag")``).
 MAX_SUBSTEPS = 128
 #: Fraction of the RK4 stability limit actually used.
 SAFETY = 0.8
