@@ -6,7 +6,6 @@ import argparse
 
 from ..cli import emit
 from ..controllers import make_controller
-from ..errors import InputError
 from ..params import parse_assignments, plant_params
 from ..roads import make_road
 from ..simulate import simulate
@@ -31,8 +30,6 @@ def run(args: argparse.Namespace) -> int:
     plant = plant_params(parse_assignments(args.set))
     ctrl = make_controller(args.controller, args.gains)
     road = make_road(args.road, seed=args.seed, speed=args.speed)
-    if not args.duration > 0:
-        raise InputError(f"--duration must be > 0 s, got {args.duration}")
     metrics, traj = simulate(plant, ctrl, road, args.duration, args.dt, record=bool(args.plot))
     label = args.gains if args.controller == "fuzzy" else args.controller
     result = {"controller": args.controller, "label": label, "road": args.road,
