@@ -26,13 +26,23 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{message} (see '{self.prog} --help')")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The console script's parser.  With ``only``, just that sub-command's plugin is loaded:
+    ``jaxsusp simulate`` then imports neither the LMI stack nor the search's libraries."""
     parser = _Parser(prog="jaxsusp", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
     sub.required = True
-    for ep in sorted(entry_points(group="jaxsusp.commands"), key=lambda e: e.name):
+    eps = sorted(entry_points(group="jaxsusp.commands"), key=lambda e: e.name)
+    if only is not None and any(ep.name == only for ep in eps):
+        eps = [ep for ep in eps if ep.name == only]
+    for ep in eps:
         ep.load()(sub)
     return parser
+
+
+def _command_name(argv: list[str]) -> str | None:
+    """The sub-command named on the command line (its first non-option word), if any."""
+    return next((a for a in argv if not a.startswith("-")), None)
 
 
 def emit(result: dict, as_json: bool, text: str | None = None) -> None:
@@ -57,8 +67,12 @@ def _jsonable(v):
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser(_command_name(argv)).parse_args(argv)
+        from .config import configure
+
+        configure()
         return int(args.func(args) or 0)
     except InputError as e:
         print(f"jaxsusp: error: {e}", file=sys.stderr)

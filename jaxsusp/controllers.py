@@ -1,21 +1,21 @@
 """Controllers: data (an ``eqx.Module``) plus a pure function of the state.
 
-Two kinds of actuation share one simulator:
+Two kinds of actuation share one simulator, as two abstract classes:
 
-* *ideal force* baselines (:class:`Passive`, :class:`Skyhook`) apply a force directly between
-  the masses; the actuator states x5, x6 stay at zero.
-* :class:`FuzzyPDC` commands the servo-valve voltage through the saturation (7); the force is
-  the hydraulic state x5.
+* :class:`IdealForce` baselines (:class:`Passive`, :class:`Skyhook`) apply a force directly
+  between the masses; the actuator states x5, x6 stay at zero.
+* :class:`ValveController` (:class:`FuzzyPDC`) commands the servo-valve voltage through the
+  saturation (7); the force is the hydraulic state x5.
 
 ``FuzzyPDC.K`` batches: a stack of gains of shape ``(N, 2, 6)`` goes through ``jax.vmap``.
 """
 
 from __future__ import annotations
 
+import abc
 import json
 import math
 from pathlib import Path
-from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -27,33 +27,60 @@ from .model import membership, nonlinearity
 from .params import PlantParams
 
 
-class Passive(eqx.Module):
-    """No actuator: F_a ≡ 0."""
+class Controller(eqx.Module):
+    """Base of every controller the simulator accepts."""
 
-    hydraulic: ClassVar[bool] = False
+
+class IdealForce(Controller):
+    """A force applied between the masses with no actuator dynamics."""
+
+    @abc.abstractmethod
+    def force(self, p: PlantParams, x: Float[Array, "6"]) -> Float[Array, ""]:
+        """Force on the sprung mass [N] at state ``x``."""
+
+
+class ValveController(Controller):
+    """A servo-valve voltage command; the hydraulic actuator (x5, x6) makes the force."""
+
+    @abc.abstractmethod
+    def voltage(self, p: PlantParams, x: Float[Array, "6"]) -> Float[Array, ""]:
+        """Commanded voltage [V] before the saturation (7)."""
+
+    @property
+    def eps(self):
+        """Sector parameter ε the certificate assumed: |u| ≤ u_lim/ε is where it applies."""
+        return 1.0
+
+
+class Passive(IdealForce):
+    """No actuator: F_a ≡ 0."""
 
     def force(self, p: PlantParams, x: Float[Array, "6"]) -> Float[Array, ""]:
         return 0.0 * x[2]
 
 
-class Skyhook(eqx.Module):
+class Skyhook(IdealForce):
     """Passive plus an ideal skyhook force F_a = −c_sky·ż_s (c_sky from the plant, ``csky``)."""
-
-    hydraulic: ClassVar[bool] = False
 
     def force(self, p: PlantParams, x: Float[Array, "6"]) -> Float[Array, ""]:
         return -p.csky * x[2]
 
 
-class FuzzyPDC(eqx.Module):
+class FuzzyPDC(ValveController):
     """PDC fuzzy state feedback (9): u = (h1·K1 + h2·K2)·x [V], before saturation.
 
-    ``K`` has shape ``(2, 6)``: rows K1 (vertex f_min) and K2 (vertex f_max), state order of
-    SPEC §1.
+    ``K`` has shape ``(2, 6)``: rows K1 (vertex f_min) and K2 (vertex f_max), in the state
+    order x = [z_s−z_u, z_u−z_r, ż_s, ż_u, F_a, x_v].  ``sector`` is the ε the gains were
+    designed for (the certificate holds while |u| ≤ u_lim/ε); 1 when unknown, which counts
+    every saturated sample as outside the certificate.
     """
 
     K: Float[Array, "2 6"]
-    hydraulic: ClassVar[bool] = True
+    sector: Float[Array, ""] | float = 1.0
+
+    @property
+    def eps(self):
+        return self.sector
 
     def voltage(self, p: PlantParams, x: Float[Array, "6"]) -> Float[Array, ""]:
         h1 = membership(p, nonlinearity(p, x[4], x[5]))
@@ -63,8 +90,13 @@ class FuzzyPDC(eqx.Module):
         K = np.asarray(self.K)
         if K.ndim != 2:
             return f"FuzzyPDC(K: array{K.shape})"
-        rows = ["[" + ", ".join(f"{v:.6g}" for v in r) + "]" for r in K]
-        return f"FuzzyPDC(K1={rows[0]}, K2={rows[1]})"
+        rows = format_gains(K)
+        return f"FuzzyPDC(K1={rows[0]}, K2={rows[1]}, eps={float(np.asarray(self.sector)):g})"
+
+
+def format_gains(K) -> list[str]:
+    """The two gain rows of ``K`` (2, 6) as ``[a, b, …]`` strings: the one gains formatter."""
+    return ["[" + ", ".join(f"{v:.6g}" for v in row) + "]" for row in np.asarray(K, float).reshape(2, 6)]
 
 
 #: Published gains of Du & Zhang, (24), (26) and (27), with the (ε, ρ_p) they were designed at.
@@ -110,8 +142,11 @@ def gains_array(K1, K2) -> np.ndarray:
 def load_gains(spec: str) -> np.ndarray:
     """Gains ``(2, 6)`` from a preset name (``paper24|paper26|paper27``) or a JSON gains file.
 
-    A gains file is ``{"K1": [6 numbers], "K2": [6 numbers]}`` (extra keys are ignored).
-    Raises :class:`InputError` for an unknown name, a missing or malformed file.
+    A gains file is ``{"K1": [6 numbers], "K2": [6 numbers]}``; other keys are provenance,
+    except that a file which says of itself ``"certified": false`` or ``"verified": false``
+    (what ``tune`` or ``design`` write when their final check failed) is refused: its gains
+    would otherwise load like certified ones.  Raises :class:`InputError` for an unknown
+    name, a missing, malformed or self-declared uncertified file.
     """
     if spec in PRESETS:
         return gains_array(PRESETS[spec]["K1"], PRESETS[spec]["K2"])
@@ -130,6 +165,10 @@ def load_gains(spec: str) -> np.ndarray:
         raise InputError(f"gains file {spec} is not valid JSON: {e.msg} at line {e.lineno}") from None
     if not isinstance(data, dict) or "K1" not in data or "K2" not in data:
         raise InputError(f"gains file {spec} must be a JSON object with keys K1 and K2")
+    for key in ("certified", "verified"):
+        if data.get(key) is False:
+            raise InputError(f"gains file {spec} says {key}: false; remove that key to use "
+                             "these gains anyway")
     return gains_array(data["K1"], data["K2"])
 
 
@@ -139,6 +178,17 @@ def gains_json(K: np.ndarray, **extra) -> dict:
     return {"K1": K[0].tolist(), "K2": K[1].tolist(), **extra}
 
 
+def gains_sector(spec: str) -> float:
+    """The ε a preset or gains file was designed at (its ``eps`` key), 1.0 when it has none."""
+    if spec in PRESETS:
+        return float(PRESETS[spec]["eps"])
+    try:
+        eps = json.loads(Path(spec).read_text()).get("eps")
+    except (OSError, ValueError, AttributeError):
+        return 1.0
+    return float(eps) if isinstance(eps, (int, float)) and 0.0 < eps < 1.0 else 1.0
+
+
 def make_controller(kind: str, gains: str | np.ndarray | None = None):
     """Controller by CLI name: ``passive``, ``skyhook`` or ``fuzzy`` (default gains paper24)."""
     if kind == "passive":
@@ -146,6 +196,8 @@ def make_controller(kind: str, gains: str | np.ndarray | None = None):
     if kind == "skyhook":
         return Skyhook()
     if kind == "fuzzy":
-        K = load_gains(gains or "paper24") if not isinstance(gains, np.ndarray) else gains
-        return FuzzyPDC(jnp.asarray(K))
+        if isinstance(gains, np.ndarray):
+            return FuzzyPDC(jnp.asarray(gains))
+        spec = gains or "paper24"
+        return FuzzyPDC(jnp.asarray(load_gains(spec)), gains_sector(spec))
     raise InputError(f"unknown controller {kind!r}: use passive, skyhook or fuzzy")

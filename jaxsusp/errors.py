@@ -11,3 +11,7 @@ class InputError(JaxsuspError, ValueError):
 
 class SolverError(JaxsuspError, RuntimeError):
     """No solver could produce a verifiable answer (not the same as an infeasible design)."""
+
+
+class ConfigurationError(JaxsuspError, RuntimeError):
+    """The process is not set up as the package needs (e.g. float64 off): call configure()."""

@@ -1,8 +1,7 @@
-"""Plant parameters of SPEC §1 (Tables 1 and 2 of Du & Zhang) as an immutable pytree."""
+"""Plant parameters (Tables 1 and 2 of Du & Zhang, docs/model.md) as an immutable pytree."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import fields
 from typing import Mapping
 
@@ -12,9 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import InputError
+from .parsing import parse_assignments, parse_number  # noqa: F401 (re-exported for callers)
 
 #: Parameters that must be strictly positive (``ct`` may be zero).
 _POSITIVE = ("ms", "mu", "cs", "ks", "kt", "alpha", "gam", "Ps", "As", "tau", "Kc", "ulim")
+_POSITIVE += ("gravity", "rattle")
 _NON_NEGATIVE = ("ct", "beta", "csky")
 
 
@@ -44,6 +45,10 @@ class PlantParams(eqx.Module):
     fmin: float = 2800.0  #: lower T-S bound of f [sqrt(Pa)]
     fmax: float = 3600.0  #: upper T-S bound of f [sqrt(Pa)]
     force_region: float = 800.0  #: |F_a| bound that defines the T-S region [N]
+    gravity: float = 9.81  #: gravitational acceleration [m/s²]: the static tyre load
+    #: Rattle space: the suspension travel |z_s − z_u| available before the bump stops [m].
+    #: 80 mm is a typical passenger-car jounce/rebound travel; passive on road (25) uses 50 mm.
+    rattle: float = 0.08
 
     def __repr__(self) -> str:  # one line a control engineer can read
         body = ", ".join(f"{f.name}={_fmt(getattr(self, f.name))}" for f in fields(self))
@@ -76,17 +81,13 @@ def plant_params(overrides: Mapping[str, float] | None = None, **kw: float) -> P
         )
     clean: dict[str, float] = {}
     for name, value in values.items():
-        try:
-            v = float(value)
-        except (TypeError, ValueError):
-            raise InputError(f"plant parameter {name} must be a number, got {value!r}") from None
-        clean[name] = v
+        clean[name] = float(parse_number(value, f"plant parameter {name}"))
     p = PlantParams(**clean)
-    validate(p)
+    check_params(p)
     return p
 
 
-def validate(p: PlantParams) -> PlantParams:
+def check_params(p: PlantParams) -> PlantParams:
     """Check a concrete parameter set (scalar or stacked leaves); raise :class:`InputError`."""
     for name in PARAM_NAMES:
         v = np.asarray(getattr(p, name), dtype=float)
@@ -115,24 +116,11 @@ def force_limit(p: PlantParams) -> float:
     return p.Ps * p.As
 
 
+def static_tyre_load(p: PlantParams):
+    """(m_s + m_u)·g [N]: a dynamic tyre load k_t·|z_u − z_r| beyond it lifts the wheel."""
+    return (p.ms + p.mu) * p.gravity
+
+
 def parse_finite(text: str, what: str) -> float:
     """``text`` as a finite float; :class:`InputError` naming ``what`` otherwise."""
-    try:
-        v = float(text)
-    except (TypeError, ValueError):
-        raise InputError(f"{what}: {text!r} is not a number") from None
-    if not math.isfinite(v):
-        raise InputError(f"{what} must be finite, got {text}")
-    return v
-
-
-def parse_assignments(items: list[str] | None) -> dict[str, float]:
-    """Parse CLI ``NAME=VALUE`` strings; raise :class:`InputError` on malformed ones."""
-    out: dict[str, float] = {}
-    for item in items or []:
-        name, sep, value = item.partition("=")
-        name = name.strip()
-        if not sep or not name:
-            raise InputError(f"--set expects NAME=VALUE, got {item!r}")
-        out[name] = parse_finite(value, f"--set {name}")
-    return out
+    return parse_number(text, what)

@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .params import PlantParams  # noqa: E402
-from .simulate import Trajectory  # noqa: E402
+from .rollout import Trajectory  # noqa: E402
 
 #: One colour per controller label, used by every figure of the project.
 COLORS = {

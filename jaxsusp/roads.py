@@ -12,6 +12,8 @@ z_r(0) = 0, matching x(0) = 0.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -83,6 +85,8 @@ def iso8608_road(
         raise InputError(f"unknown ISO 8608 class {road_class!r}: use one of A..H")
     if not (np.isfinite(speed) and speed > 0):
         raise InputError(f"vehicle speed must be a positive number [m/s], got {speed}")
+    if isinstance(seed, bool) or int(seed) != seed or seed < 0:
+        raise InputError(f"road seed must be an integer >= 0, got {seed!r}")
     if int(n_components) < 1:
         raise InputError("n_components must be >= 1")
     lo, hi = band
@@ -110,15 +114,81 @@ def bump_road(height: float = 0.05, length: float = 2.0, speed: float = 10.0, st
     )
 
 
+@dataclass(frozen=True)
+class RoadSpec:
+    """A road by name, as data: what every command and scenario file writes.
+
+    The one road grammar (:func:`parse_road_spec`):
+
+    * ``paper`` — road (25);
+    * ``iso-X[:SEED][@SPEED]`` — ISO 8608 class X ∈ A…H, seed ≥ 0, vehicle speed [m/s];
+    * ``bump[:HEIGHT[:LENGTH]][@SPEED]`` — a half-cosine bump, height and length [m].
+    """
+
+    kind: str  #: paper | iso | bump
+    road_class: str = ""  #: ISO class A…H
+    seed: int = 0
+    speed: float = 20.0  #: [m/s]
+    height: float = 0.05  #: bump height [m]
+    length: float = 2.0  #: bump length [m]
+
+    @property
+    def label(self) -> str:
+        """Canonical text of this road in the grammar (round-trips through parse_road_spec)."""
+        if self.kind == "paper":
+            return "paper"
+        if self.kind == "iso":
+            return f"iso-{self.road_class}:{self.seed}@{self.speed:g}"
+        return f"bump:{self.height:g}:{self.length:g}@{self.speed:g}"
+
+    def build(self) -> Road:
+        if self.kind == "paper":
+            return paper_road()
+        if self.kind == "iso":
+            return iso8608_road(self.road_class, speed=self.speed, seed=self.seed)
+        return bump_road(self.height, self.length, self.speed)
+
+
+def parse_road_spec(spec: str, seed: int = 0, speed: float | None = None) -> RoadSpec:
+    """Parse the road grammar of :class:`RoadSpec`; ``seed``/``speed`` are the defaults that
+    a spec without ``:SEED``/``@SPEED`` takes.  :class:`InputError` on anything else."""
+    from .parsing import parse_number
+
+    text = str(spec).strip()
+    head, at, sp = text.partition("@")
+    parts = head.split(":")
+    name = parts[0].lower()
+    usage = "use paper, iso-A..iso-H[:seed][@speed] or bump[:height[:length]][@speed]"
+    if at and not sp:
+        raise InputError(f"road {spec!r}: '@' must be followed by a speed in m/s")
+    v = parse_number(sp, f"speed of road {spec!r}", positive=True) if at else None
+    if name == "paper" and len(parts) == 1 and not at:
+        return RoadSpec("paper")
+    if name.startswith("iso-") and len(name) == 5 and len(parts) <= 2:
+        c = name[-1].upper()
+        if c not in ISO8608_GD0:
+            raise InputError(f"unknown ISO 8608 class in road {spec!r}: use A..H")
+        sd = parse_number(parts[1], f"seed of road {spec!r}", lo=0, integer=True) if len(parts) == 2 else seed
+        sd = parse_number(sd, "road seed", lo=0, integer=True)
+        speed_ = v if v is not None else (20.0 if speed is None else speed)
+        return RoadSpec("iso", c, int(sd), float(parse_number(speed_, "vehicle speed", positive=True)))
+    if name == "bump" and len(parts) <= 3:
+        h = parse_number(parts[1], f"height of road {spec!r}", positive=True) if len(parts) > 1 else 0.05
+        ln = parse_number(parts[2], f"length of road {spec!r}", positive=True) if len(parts) > 2 else 2.0
+        speed_ = v if v is not None else (10.0 if speed is None else speed)
+        return RoadSpec("bump", height=float(h), length=float(ln),
+                        speed=float(parse_number(speed_, "vehicle speed", positive=True)))
+    raise InputError(f"unknown road {spec!r}: {usage}")
+
+
+def parse_road(spec: str, seed: int = 0, speed: float | None = None) -> Road:
+    """The :class:`Road` of a spec in the road grammar (see :class:`RoadSpec`)."""
+    return parse_road_spec(spec, seed, speed).build()
+
+
 def make_road(name: str, seed: int = 0, speed: float = 20.0) -> Road:
-    """Road by CLI name: ``paper``, ``iso-A`` … ``iso-H`` (at ``speed``, ``seed``) or ``bump``."""
-    if name == "paper":
-        return paper_road()
-    if name == "bump":
-        return bump_road()
-    if name.lower().startswith("iso-") and len(name) == 5:
-        return iso8608_road(name[-1], speed=speed, seed=seed)
-    raise InputError(f"unknown road {name!r}: use paper, iso-A..iso-H or bump")
+    """Road by CLI name (same grammar as :func:`parse_road`; ``speed`` applies to ISO roads)."""
+    return parse_road_spec(name, seed, None if str(name).startswith("bump") else speed).build()
 
 
 def stack_roads(roads: list[Road]) -> Road:

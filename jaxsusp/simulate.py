@@ -1,19 +1,21 @@
-"""Simulation: one run, and batches of gain sets (× roads × plants) on the JAX device.
+"""Simulation for users: one run, and batches of gain sets (× roads × plants), on the device.
 
-The fixed-step path integrates with RK4 at ``dt / substeps``, the substep count chosen per
-gain set from the closed-loop spectra (:mod:`jaxsusp.stepsize`), and accumulates metrics on
-the sample grid t_k = k·dt.  Gain sets too stiff for :data:`~jaxsusp.stepsize.MAX_SUBSTEPS`
-go to diffrax's implicit Kvaerno5 (:mod:`jaxsusp.simulate_diffrax`), or come back flagged
-with ``stiff="flag"``.  A batch is split into groups of equal substep count, each group one
-``jit(vmap(...))`` call, padded to a bucket size so that a genetic algorithm's varying group
-sizes reuse compiled code, and sharded over the local devices (on a CPU, one XLA host device
-per core: see :mod:`jaxsusp`).
+Both call the one engine, :func:`jaxsusp.rollout.rollout`, with the metrics observer.  This
+module is the host-side scheduler around it:
+
+* the solver per gain set: RK4 at ``dt / substeps``, the substep count from the closed-loop
+  spectra (:mod:`jaxsusp.stepsize`); gain sets too stiff for
+  :data:`~jaxsusp.stepsize.MAX_SUBSTEPS` go to the implicit :class:`~jaxsusp.solvers.Adaptive`
+  solver, or come back flagged with ``stiff="flag"``;
+* a batch is split into groups of equal substep count, each group one ``jit(vmap(rollout))``
+  call, padded to a bucket size so that a genetic algorithm's varying group sizes reuse
+  compiled code, cut into chunks, and sharded over the local devices (on a CPU, one XLA host
+  device per core: see :func:`jaxsusp.configure`).
 """
 
 from __future__ import annotations
 
 from functools import partial
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -21,69 +23,37 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, Float
 
-from .controllers import FuzzyPDC, Passive, Skyhook
-from .dynamics import observe, step, system
+from .config import require_x64
+from .controllers import Controller, FuzzyPDC, IdealForce
 from .errors import InputError
 from .metrics import (
-    DEFAULT_DT, FLAG_NONFINITE, FLAG_TOO_STIFF, FLAG_UNSTABLE, Metrics, Sample, accumulate, check_horizon,
-    finalize, init_accumulator,
+    DEFAULT_DT, FLAG_NONFINITE, FLAG_TOO_STIFF, FLAG_UNSTABLE, Metrics, MetricsObserver,
+    check_horizon, flagged_metrics,
 )
 from .params import PlantParams
 from .roads import Road
-from .simulate_diffrax import run_adaptive, run_adaptive_jit
+from .rollout import Trajectory, rollout
+from .solvers import RK4, Adaptive
 from .stepsize import substeps_for
 
-class Trajectory(NamedTuple):
-    """Time histories on the sample grid (leading axis: time)."""
-
-    t: Float[Array, " T"]
-    x: Float[Array, "T 6"]
-    sample: Sample
+__all__ = ["simulate", "simulate_batch", "substeps_of", "Trajectory"]
 
 
-def rollout(p: PlantParams, ctrl, road: Road, dt, n_steps: int, substeps, record: bool):
-    """One run from x(0) = 0 at a fixed RK4 step ``dt / substeps``: (Metrics, Trajectory or None).
-
-    Pure; batch with ``jax.vmap`` from outside.  ``substeps`` may be a Python int (unrolled,
-    differentiable by ``jax.grad``) or a traced integer (one compiled program serves every
-    substep count, forward only).  The caller picks it (:func:`jaxsusp.stepsize.substeps_for`):
-    no stability check is made here.
-    """
-    sys = system(p)
-    h = dt / substeps
-    unroll = {"unroll": min(substeps, 8)} if isinstance(substeps, int) else {}
-
-    def sample_interval(carry, k):
-        x, acc = carry
-        t0 = k * dt
-        x = jax.lax.fori_loop(0, substeps, lambda j, x: step(sys, ctrl, road, x, t0 + j * h, h), x, **unroll)
-        s = observe(sys, ctrl, road, x, t0 + dt)
-        return (x, accumulate(acc, s)), ((x, s) if record else None)
-
-    x0 = jnp.zeros(6)
-    (_, acc), ys = jax.lax.scan(sample_interval, (x0, init_accumulator()), jnp.arange(n_steps))
-    metrics = finalize(acc, n_steps)
-    if not record:
-        return metrics, None
-    t = dt * jnp.arange(1, n_steps + 1)
-    return metrics, Trajectory(t, ys[0], ys[1])
+@partial(jax.jit, static_argnames=("solver", "n_steps", "dt", "record"))
+def _run_one(p, ctrl, road, solver, n_steps, dt, record):
+    return rollout(p, ctrl, road, solver, MetricsObserver(dt), n_steps, dt, record)
 
 
-#: :func:`rollout` compiled with a static substep count: differentiable (wrap the loss in
-#: ``jax.checkpoint`` for long horizons).
-run_fixed_step = jax.jit(rollout, static_argnames=("n_steps", "substeps", "record"))
-
-
-def substeps_of(p: PlantParams, ctrl, dt: float) -> int:
+def substeps_of(p: PlantParams, ctrl: Controller, dt: float) -> int:
     """Substeps for one controller: 1 for the ideal-force baselines, else see ``substeps_for``."""
-    if not ctrl.hydraulic:
+    if isinstance(ctrl, IdealForce):
         return 1
     return int(substeps_for(p, np.asarray(ctrl.K)[None], dt)[0])
 
 
 def simulate(
     p: PlantParams,
-    ctrl: Passive | Skyhook | FuzzyPDC,
+    ctrl: Controller,
     road: Road,
     duration: float = 5.0,
     dt: float = DEFAULT_DT,
@@ -96,20 +66,13 @@ def simulate(
     grid t_k = k·dt.  ``substeps`` overrides the automatic choice; gains too stiff for the
     fixed-step path are integrated by the implicit adaptive solver instead.
     """
+    require_x64()
     n = check_horizon(duration, dt)
     sub = substeps_of(p, ctrl, dt) if substeps is None else int(substeps)
     if sub < 0:
-        return _flagged_metrics((), FLAG_UNSTABLE), None
-    if sub > 0:
-        return run_fixed_step(p, ctrl, road, dt, n, sub, record)
-    metrics, xs, samples, _ = run_adaptive_jit(p, ctrl, road, dt, n)
-    return metrics, (Trajectory(dt * jnp.arange(1, n + 1), xs, samples) if record else None)
-
-
-def _flagged_metrics(shape, flags) -> Metrics:
-    """NaN metrics for members that are not integrated; ``flags`` broadcasts to ``shape``."""
-    nan = np.full(shape, np.nan)
-    return Metrics(*([nan] * 14), valid=np.zeros(shape, bool), flags=np.full(shape, flags))
+        return flagged_metrics((), FLAG_UNSTABLE), None
+    solver = RK4(sub) if sub > 0 else Adaptive()
+    return _run_one(p, ctrl, road, solver, n, float(dt), bool(record))
 
 
 def _bucket(n: int, n_devices: int) -> int:
@@ -118,13 +81,13 @@ def _bucket(n: int, n_devices: int) -> int:
     return -(-size // n_devices) * n_devices
 
 
-def _shard(K: np.ndarray):
-    """Place the gains on all local devices, split along the batch axis."""
+def _shard(a: np.ndarray):
+    """Place ``a`` on all local devices, split along its first (batch) axis."""
     devices = jax.local_devices()
     if len(devices) == 1:
-        return jnp.asarray(K)
+        return jnp.asarray(a)
     mesh = Mesh(np.array(devices), ("batch",))
-    return jax.device_put(jnp.asarray(K), NamedSharding(mesh, PartitionSpec("batch")))
+    return jax.device_put(jnp.asarray(a), NamedSharding(mesh, PartitionSpec("batch")))
 
 
 #: Largest batch one call integrates; larger groups run as several calls.  Measured on road
@@ -136,26 +99,29 @@ CHUNK = 1024
 STATIC_GROUP = 256
 
 
-@partial(jax.jit, static_argnames=("n_steps", "static_substeps", "implicit", "road_batched", "plant_batched"))
-def _run_gains(p, K, road, dt, n_steps, substeps, static_substeps, implicit, road_batched, plant_batched) -> Metrics:
-    """vmap over gains (and roads, plants) of one run, RK4 or the implicit solver.
+@partial(jax.jit, static_argnames=("n_steps", "dt", "static_substeps", "implicit", "road_batched",
+                                   "plant_batched", "paired"))
+def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_substeps, implicit, road_batched,
+               plant_batched, paired) -> Metrics:
+    """vmap of :func:`rollout` over gains (and roads, plants), RK4 or the implicit solver.
 
     ``substeps`` is traced unless ``static_substeps`` is given: a genetic algorithm's small
     groups with varying substep counts then reuse one program per bucket size.
     """
+    observer = MetricsObserver(dt)
+    solver = Adaptive() if implicit else RK4(substeps if static_substeps is None else static_substeps)
 
-    def one(p, K, road):
-        if implicit:
-            return run_adaptive(p, FuzzyPDC(K), road, dt, n_steps)[0]
-        sub = substeps if static_substeps is None else static_substeps
-        return rollout(p, FuzzyPDC(K), road, dt, n_steps, sub, False)[0]
+    def one(p, K, eps, road):
+        return rollout(p, FuzzyPDC(K, eps), road, solver, observer, n_steps, dt)[0]
 
-    fn = jax.vmap(one, in_axes=(None, 0, None))
+    fn = jax.vmap(one, in_axes=(None, 0, 0, None))
+    if paired:  # scenario axis: the s-th plant drives on the s-th road
+        return jax.vmap(fn, in_axes=(0, None, None, 0))(p, K, eps, road)
     if road_batched:
-        fn = jax.vmap(fn, in_axes=(None, None, 0))
+        fn = jax.vmap(fn, in_axes=(None, None, None, 0))
     if plant_batched:
-        fn = jax.vmap(fn, in_axes=(0, None, None))
-    return fn(p, K, road)
+        fn = jax.vmap(fn, in_axes=(0, None, None, None))
+    return fn(p, K, eps, road)
 
 
 def _leading(tree) -> int | None:
@@ -172,37 +138,41 @@ def simulate_batch(
     road_batched: bool = False,
     plant_batched: bool = False,
     stiff: str = "implicit",
+    eps: Float[Array, " N"] | float = 1.0,
+    paired: bool = False,
 ) -> Metrics:
     """Metrics of N PDC gain sets, optionally over R stacked roads and P stacked plants.
 
-    ``K``: ``(N, 2, 6)``.  With ``road_batched`` the road's leaves carry a leading axis R
+    ``K``: ``(N, 2, 6)``; ``eps``: the sector ε each set was designed at, ``(N,)`` or one
+    number (1: unknown, so every saturated sample counts against ``cert_violation``).  With
+    ``road_batched`` the road's leaves carry a leading axis R
     (:func:`jaxsusp.roads.stack_roads`); with ``plant_batched`` the plant's carry P
     (:func:`jaxsusp.params.stack_params`).  The result's arrays have shape ``([P,] [R,] N)``
-    as numpy.  One member that diverges is flagged in its own entry; the others are unaffected.
+    as numpy; with ``paired`` the plant and road stacks share one scenario axis S (the s-th
+    plant on the s-th road) and the shape is ``(S, N)``.  One member that diverges is flagged in its own entry; the others are unaffected.
     Members with non-finite gains (``FLAG_NONFINITE``) or an unstable unsaturated closed loop
     (``FLAG_UNSTABLE``) are not integrated: their metrics are NaN.  Members too stiff
     for the fixed-step path go to the implicit solver (``stiff="implicit"``) or are flagged
     ``FLAG_TOO_STIFF`` (``stiff="flag"``).
     """
+    require_x64()
     K = np.asarray(K, dtype=float)
     if K.ndim != 3 or K.shape[1:] != (2, 6):
         raise InputError(f"gains must have shape (N, 2, 6), got {K.shape}")
     if stiff not in ("implicit", "flag"):
         raise InputError(f"stiff must be 'implicit' or 'flag', got {stiff!r}")
+    eps = np.broadcast_to(np.asarray(eps, dtype=float), K.shape[:1])
     n = check_horizon(duration, dt)
-    plants = (
-        [jax.tree_util.tree_map(lambda v, i=i: v[i], p) for i in range(_leading(p))]
-        if plant_batched else [p]
-    )
-    per_plant = np.array([substeps_for(q, K, dt) for q in plants])
-    # The stiffest plant sets the step; unstable or too stiff on any plant decides the member.
-    worst = per_plant.min(axis=0)
-    sub = np.where(worst <= 0, worst, per_plant.max(axis=0))
+    if paired:
+        plant_batched = road_batched = True
+        if _leading(p) != _leading(road):
+            raise InputError(f"paired needs as many plants as roads, got {_leading(p)} and {_leading(road)}")
+    sub = batch_substeps(p, K, dt, plant_batched)
     lead = (_leading(p),) if plant_batched else ()
-    lead += (_leading(road),) if road_batched else ()
+    lead += (_leading(road),) if road_batched and not paired else ()
     finite = np.all(np.isfinite(K), axis=(1, 2))
     flags = np.select([~finite, sub < 0, sub == 0], [FLAG_NONFINITE, FLAG_UNSTABLE, FLAG_TOO_STIFF], 0)
-    out = [np.array(v) for v in _flagged_metrics(lead + (K.shape[0],), flags)]
+    out = [np.array(v) for v in flagged_metrics(lead + (K.shape[0],), flags)]
     groups = np.unique(sub[(sub > 0) | ((sub == 0) & (stiff == "implicit"))])
     pending = []  # dispatch every chunk first (JAX runs them asynchronously), then collect
     for s in groups:
@@ -212,10 +182,21 @@ def simulate_batch(
             size = _bucket(idx.size, jax.local_device_count())
             padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
             static = int(s) if size >= STATIC_GROUP else None
-            m = _run_gains(p, _shard(K[padded]), road, dt, n, jnp.asarray(max(int(s), 1)), static,
-                           bool(s == 0), road_batched, plant_batched)
+            m = _run_gains(p, _shard(K[padded]), _shard(eps[padded]), road, n, float(dt),
+                           jnp.asarray(max(int(s), 1)), static, bool(s == 0), road_batched,
+                           plant_batched, paired)
             pending.append((idx, m))
     for idx, m in pending:
         for field, arr in zip(out, m):
             field[..., idx] = np.asarray(arr)[..., : idx.size]
     return Metrics(*out)
+
+
+def batch_substeps(p: PlantParams, K: np.ndarray, dt: float, plant_batched: bool = False) -> np.ndarray:
+    """Substeps per gain set ``(N,)`` over every plant of a stack: the stiffest plant sets the
+    step; unstable (−1) or too stiff (0) on any plant decides the member."""
+    plants = ([jax.tree_util.tree_map(lambda v, i=i: v[i], p) for i in range(_leading(p))]
+              if plant_batched else [p])
+    per_plant = np.array([substeps_for(q, K, dt) for q in plants])
+    worst = per_plant.min(axis=0)
+    return np.where(worst <= 0, worst, per_plant.max(axis=0))

@@ -1,8 +1,10 @@
 import os
 import sys
 
-# Import jaxsusp first so that it can request one XLA host device per core.
-import jaxsusp  # noqa: F401
+import jaxsusp
+
+# Before any array exists: float64, and one XLA host device per core (as the CLI does).
+jaxsusp.configure()
 import pytest
 
 from jaxsusp.reference import reference_simulate

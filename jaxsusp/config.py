@@ -1,0 +1,75 @@
+"""Process-wide JAX settings, made explicit: one function, called once, before any array exists.
+
+``import jaxsusp`` changes nothing in the process.  Scripts, the console script and the test
+suite call :func:`configure` first; an API user does the same::
+
+    import jaxsusp as js
+    js.configure()          # float64, and one XLA host device per CPU core
+
+Why these two settings:
+
+* float64 is the reference precision of every result (the closed loop spans eigenvalues from
+  −1 to −1e7 s⁻¹ and the LMI certificates are checked to 1e-9), so the simulator refuses to
+  run in float32 unless asked (:func:`require_x64`).
+* On a CPU, one XLA device that uses every core ran this small-matrix loop about 4× slower
+  than one host device per core with the batch sharded over them; the device count can only
+  be chosen before JAX starts its backend.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+
+from .errors import ConfigurationError
+
+_FLAG = "--xla_force_host_platform_device_count"
+
+
+def _backend_started() -> bool:
+    """True once JAX has created its backends (after which the device count is fixed)."""
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+
+        return bool(getattr(xla_bridge, "_backends", {}))
+    except Exception:  # noqa: BLE001 - private API moved: assume started, be conservative
+        return True
+
+
+def configure(x64: bool = True, host_devices: int | None = None) -> dict:
+    """Set float64 and the CPU host device count for this process; returns what is in force.
+
+    ``host_devices``: XLA host devices on a CPU (default: ``JAXSUSP_HOST_DEVICES`` or the
+    number of usable cores).  It only takes effect before JAX's backend starts (before the
+    first array is created); afterwards a differing request warns and changes nothing.
+    Idempotent.  On a GPU the device count is the GPUs' and this flag is inert.
+    """
+    n = host_devices or int(os.environ.get("JAXSUSP_HOST_DEVICES") or len(os.sched_getaffinity(0)))
+    if n < 1:
+        raise ConfigurationError(f"host_devices must be >= 1, got {n}")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if not _backend_started():
+        if _FLAG not in flags:
+            os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={n}".strip()
+    elif host_devices is not None:
+        import jax
+
+        if jax.local_device_count() != host_devices and jax.default_backend() == "cpu":
+            warnings.warn(f"JAX already started with {jax.local_device_count()} devices; "
+                          f"configure(host_devices={host_devices}) comes too late", stacklevel=2)
+    import jax
+
+    jax.config.update("jax_enable_x64", bool(x64))
+    return {"x64": bool(jax.config.jax_enable_x64), "xla_flags": os.environ.get("XLA_FLAGS", "")}
+
+
+def require_x64() -> None:
+    """Raise :class:`ConfigurationError` unless float64 is on (see :func:`configure`)."""
+    import jax
+
+    if not jax.config.jax_enable_x64:
+        raise ConfigurationError(
+            "float64 is off: call jaxsusp.configure() once before simulating or tuning")
