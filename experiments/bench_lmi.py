@@ -1,8 +1,11 @@
-"""Verified LMI designs per second (issue 3): rebuild vs parametrised vs a process pool.
+"""Verified LMI designs per second: rebuild vs parametrised vs a process pool.
 
 * rebuild: a new :class:`~jaxsusp.synthesis.DesignProblem` (cvxpy build + compile) per design;
 * param: one problem, new (ε, ρ_p) values only (cvxpy DPP: no re-compilation);
-* pool: the parametrised problem in each worker of a process pool over all cores.
+* pool: the parametrised problem in each worker of a process pool over all cores;
+* many: one :class:`~jaxsusp.lmi.LMIEngine` and :meth:`~jaxsusp.lmi.LMIEngine.solve_many`
+  over all points per stage (the batched interface; with the cvxpy backend still one solve
+  after the other, the baseline for a batched backend).
 
 Each mode is timed for the default two-stage design (logdet, δ = 0.1) and for stage 1 alone
 (min_gamma).  Only designs whose certificate verified count.  Prints a table, writes
@@ -59,6 +62,25 @@ def run_param(pts, criterion):
     return ok, time.perf_counter() - t
 
 
+def run_many(pts, criterion):
+    from jaxsusp.lmi import LMIEngine, LMIPoint
+    from jaxsusp.synthesis import CRITERIA, DEFAULT_DELTA
+
+    E = LMIEngine()
+    f1 = E.problem()
+    f2 = None if criterion == "min_gamma" else E.problem(criterion, CRITERIA[criterion],
+                                                         gamma_cap=True)
+    warm = E.solve(f1, LMIPoint(*pts[0]))  # compile outside the clock
+    if f2 is not None:
+        E.solve(f2, LMIPoint(*pts[0], gamma_cap=(1 + DEFAULT_DELTA) * warm.gamma_solver))
+    t = time.perf_counter()
+    s1 = E.solve_many(f1, [LMIPoint(e, r) for e, r in pts])
+    if f2 is not None:  # stage 2 where stage 1 verified (a failed stage 2 keeps stage 1)
+        E.solve_many(f2, [LMIPoint(s.eps, s.rho, gamma_cap=(1 + DEFAULT_DELTA) * s.gamma_solver)
+                          for s in s1 if s.verified])
+    return sum(s.verified for s in s1), time.perf_counter() - t
+
+
 def run_pool(pts, criterion, workers):
     # spawn, not fork: the parent has imported JAX, whose threads do not survive a fork.
     ctx = multiprocessing.get_context("spawn")
@@ -81,7 +103,8 @@ def main(argv=None) -> int:
     for criterion in ("logdet", "min_gamma"):
         for mode, fn, m in (("rebuild", lambda p: run_rebuild(p, criterion), n_rebuild),
                             ("param", lambda p: run_param(p, criterion), n),
-                            (f"pool{workers}", lambda p: run_pool(p, criterion, workers), n)):
+                            (f"pool{workers}", lambda p: run_pool(p, criterion, workers), n),
+                            ("many", lambda p: run_many(p, criterion), n)):
             pts = points(m)
             ok, dt = fn(pts)
             rows.append({"criterion": criterion, "mode": mode, "designs": m, "verified": int(ok),

@@ -1,4 +1,4 @@
-"""``jaxsusp design`` and ``jaxsusp certify`` (SPEC §6): JSON keys, exit codes, one-line errors."""
+"""``jaxsusp design`` and ``jaxsusp certify``: JSON keys, exit codes, one-line errors."""
 
 import json
 import subprocess
@@ -20,6 +20,9 @@ def test_design_json_keys_and_gains_file(capsys, tmp_path):
     assert rc == 0
     assert {"eps", "rho", "status", "feasible", "gamma", "K1", "K2", "verified"} <= set(d)
     assert d["feasible"] and d["verified"] and len(d["K1"]) == len(d["K2"]) == 6
+    assert d["status"] == "verified" and d["ellipsoid_in_region"] is False
+    assert d["guaranteed_road_energy"] == pytest.approx(d["rho"] / d["gamma"] ** 2, rel=1e-12)
+    assert d["ellipsoid_in_ts_region"] == (d["ellipsoid_q55"] <= 800.0**2)
     assert d["gamma"] <= (1 + d["delta"]) * d["gamma_star"] * (1 + 1e-6)
     # What design prints is a gains file that certify accepts, and it certifies.
     f = tmp_path / "design.json"
@@ -39,6 +42,19 @@ def test_certify_paper24(capsys):
     rc, c, _ = run_json(capsys, ["certify", "--gains", "paper24", "--eps", "0.516",
                                  "--rho", "3.98e-5", "--json"])
     assert rc == 0 and c["certified"] is True and 11.6 < c["gamma"] < 12.2
+    assert c["guaranteed_road_energy"] == pytest.approx(3.98e-5 / c["gamma"] ** 2, rel=1e-12)
+    assert c["ellipsoid_in_ts_region"] is True and 0 < c["ellipsoid_q55"] <= 800.0**2
+
+
+def test_design_ellipsoid_in_region_flag(capsys):
+    """At (0.1, 1e-5) the default design's ellipsoid reaches |F_a| ≈ 1.28 kN; with the flag it
+    stays inside the ±800 N region, and the design still verifies."""
+    argv = ["design", "--eps", "0.1", "--rho", "1e-5", "--json"]
+    rc, free, _ = run_json(capsys, argv)
+    assert rc == 0 and free["verified"] and free["ellipsoid_in_ts_region"] is False
+    rc, inside, _ = run_json(capsys, argv + ["--ellipsoid-in-region"])
+    assert rc == 0 and inside["verified"] and inside["ellipsoid_in_region"] is True
+    assert inside["ellipsoid_in_ts_region"] is True and inside["ellipsoid_q55"] <= 800.0**2
 
 
 def test_certify_text_output(capsys):

@@ -1,4 +1,4 @@
-"""LMI synthesis and certification (issue 3), cross-checked without trusting the solver.
+"""LMI synthesis and certification, cross-checked without trusting the solver.
 
 The independent checks here do not reuse :mod:`jaxsusp.verify`: (19) is checked in its
 Schur-complement form (17) after the test's own diagonal congruence, (23) as
@@ -12,6 +12,8 @@ import pytest
 
 from jaxsusp.controllers import PRESETS, load_gains
 from jaxsusp.errors import InputError, SolverError
+from jaxsusp.lmi import LMIEngine, LMIPoint, Status
+from jaxsusp.projection import Projector
 from jaxsusp.synthesis import (CRITERIA, DEFAULT_SCALING, CertifyProblem, DesignProblem,
                                plant_data)
 
@@ -73,14 +75,29 @@ def test_paper24_is_certified_at_its_design_point(cp_):
     K = load_gains("paper24")
     r = cp_.certify(K[0], K[1], *PAPER)
     check_independently(r)
-    assert 11.6 < r.gamma < 12.2  # SPEC §5 measured ≈ 11.9
+    assert 11.6 < r.gamma < 12.2  # measured ≈ 11.9 when the project was specified
     np.testing.assert_array_equal(r.K, K)
 
 
-def test_paper24_not_certified_below_its_gamma(cp_):
-    """Certification is not vacuous: a much larger ρ_p (smaller ellipsoid allowance) fails."""
+def test_paper24_not_certified_below_its_gamma():
+    """The certified γ is a real bound: with γ capped at 0.99·γ_certified a solver proves the
+    fixed-gain LMIs infeasible (not a mere failure), nothing verifies, and the independent
+    Schur-complement check of the certificate holds at γ but fails at 0.99·γ."""
     K = load_gains("paper24")
-    assert not cp_.certify(K[0], K[1], 0.516, 1.0).feasible
+    E = LMIEngine(fixed_gains=True)
+    free = E.solve(E.problem(), LMIPoint(*PAPER, K=K))
+    assert free.status is Status.VERIFIED
+    capped = E.solve(E.problem(gamma_cap=True), LMIPoint(*PAPER, K=K, gamma_cap=0.99 * free.gamma))
+    assert capped.status is Status.INFEASIBLE  # a solver said so; SOLVER_FAILED would fail here
+    assert not capped.verified and capped.status.value == "infeasible"
+    for i, A in enumerate(D.A):
+        Y = free.Y[i : i + 1]
+        assert schur17_max_eig(A, free.Q, Y, free.mu, free.gamma, PAPER[0]) < 0
+    worst = max(schur17_max_eig(A, free.Q, free.Y[i : i + 1], free.mu, 0.99 * free.gamma, PAPER[0])
+                for i, A in enumerate(D.A))
+    assert worst > 0
+    # A huge ρ_p (a tiny voltage allowance in (23)) is not certified either.
+    assert not CertifyProblem().certify(K[0], K[1], 0.516, 1.0).feasible
 
 
 @pytest.mark.parametrize("eps,rho", [PAPER, (0.9, 1e-5), (0.3, 1e-3)])
@@ -109,7 +126,10 @@ def test_scaling_invariance():
 def test_problems_are_dpp(dp, cp_):
     assert dp.stage1.is_dcp(dpp=True)
     assert all(dp.stage2(c).is_dcp(dpp=True) for c in CRITERIA)
+    assert all(dp.stage2(c, ellipsoid=True).is_dcp(dpp=True) for c in CRITERIA)
+    assert dp.engine.problem("min_gamma", ellipsoid=True).problem.is_dcp(dpp=True)
     assert cp_.problem.is_dcp(dpp=True)
+    assert Projector().problem.is_dcp(dpp=True)
 
 
 def test_result_prints_and_serialises(dp, tmp_path):
@@ -146,7 +166,7 @@ def test_bad_options(dp, cp_):
 
 
 def test_default_design_rides_at_least_as_well_as_paper24(dp):
-    """The issue's target on road (25) over 5 s: RMS ≤ paper24's 0.615 m/s²."""
+    """The design target on road (25) over 5 s: RMS ≤ paper24's 0.615 m/s²."""
     from jaxsusp.params import plant_params
     from jaxsusp.roads import paper_road
     from jaxsusp.simulate import simulate_batch

@@ -1,12 +1,18 @@
 """``jaxsusp certify --gains NAME|FILE.json --eps E --rho R [--json]``.
 
-Keys certified and gamma (the smallest certified L2 gain with the gains fixed), plus extras.
-Not certified is a result (exit 0); bad input exits 2.
+Keys certified and gamma (the smallest certified L2 gain with the gains fixed, with the
+deliberate 1e-6 margin at which it was verified), plus extras, among them the certificate's
+scope (guaranteed_road_energy, ellipsoid_q55, ellipsoid_in_ts_region).  Not certified is a
+result (exit 0); bad input exits 2.
 """
 
 from __future__ import annotations
 
-from .design import _number  # noqa: F401 (shared parser)
+from .design import _number
+
+#: Keys of the design JSON that certify repeats.
+_KEYS = ("eps", "rho", "status", "solver", "solver_status", "solve_time", "reason", "margins",
+         "guaranteed_road_energy", "ellipsoid_q55", "ellipsoid_in_ts_region")
 
 
 def register(subparsers) -> None:
@@ -27,11 +33,11 @@ def run(args) -> int:
     eps, rho = check_eps_rho(_number("eps")(args.eps), _number("rho")(args.rho))
     K = load_gains(args.gains)
     r = certify(K[0], K[1], eps, rho, solver=args.solver)
+    d = r.as_dict()
     out = {"certified": r.feasible, "gamma": r.gamma if r.feasible else None,
-           "gains": args.gains, **{k: v for k, v in r.as_dict().items()
-                                   if k in ("eps", "rho", "status", "solver", "solve_time",
-                                            "reason", "margins")}}
+           "gains": args.gains, **{k: d[k] for k in _KEYS}}
     text = (f"certify {args.gains} at eps={r.eps:g} rho={r.rho:g}: certified={r.feasible}"
-            + (f", gamma = {r.gamma:.6g}" if r.feasible else f" ({r.status}; {r.reason})"))
+            + (f", gamma = {r.gamma:.6g}, road energy <= {d['guaranteed_road_energy']:.3g} m^2/s"
+               if r.feasible else f" ({r.status}; {r.reason})"))
     emit(out, args.json, text=text)
     return 0

@@ -1,8 +1,10 @@
-"""``jaxsusp design --eps E --rho R [--criterion C] [--delta D] [--solver S] [--json]``.
+"""``jaxsusp design --eps E --rho R [--criterion C] [--delta D] [--solver S]
+[--ellipsoid-in-region] [--json]``.
 
-Prints the design of SPEC §6 (keys eps, rho, status, feasible, gamma, K1, K2, verified, plus
-extras); the JSON is also a valid gains file when feasible.  An infeasible (ε, ρ_p) is a
-result (exit 0, ``"feasible": false`` and the solver's reason), bad input exit 2.
+Prints the design (keys eps, rho, status, feasible, gamma, K1, K2, verified, plus extras such
+as the certificate's scope: guaranteed_road_energy, ellipsoid_q55, ellipsoid_in_ts_region);
+the JSON is also a valid gains file when feasible.  An infeasible (ε, ρ_p) is a result (exit 0,
+``"feasible": false`` and the solvers' reasons), bad input exit 2.
 """
 
 from __future__ import annotations
@@ -25,6 +27,9 @@ def register(subparsers) -> None:
     ps.add_argument("--delta", type=str, default=str(DEFAULT_DELTA),
                     help="stage-2 budget: gamma <= (1+delta) gamma*")
     ps.add_argument("--solver", default="auto", choices=["auto", "clarabel", "scs"])
+    ps.add_argument("--ellipsoid-in-region", action="store_true",
+                    help="also require the invariant ellipsoid inside the T-S region "
+                         "(rho_p*Q55 <= force_region^2)")
     ps.add_argument("--json", action="store_true", help="one JSON object on stdout")
     ps.set_defaults(func=run)
 
@@ -34,6 +39,7 @@ def run(args) -> int:
     from ..synthesis import check_eps_rho, design
 
     eps, rho = check_eps_rho(_number("eps")(args.eps), _number("rho")(args.rho))
-    r = design(eps, rho, criterion=args.criterion, delta=_number("delta")(args.delta), solver=args.solver)
+    r = design(eps, rho, criterion=args.criterion, delta=_number("delta")(args.delta),
+               solver=args.solver, ellipsoid_in_region=args.ellipsoid_in_region)
     emit(r.as_dict(), args.json, text=str(r))
     return 0

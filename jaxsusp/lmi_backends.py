@@ -1,0 +1,118 @@
+"""Backends of :class:`jaxsusp.lmi.LMIEngine`: who solves a compiled problem, and the ladder.
+
+A backend receives a compiled cvxpy problem (DPP: its cone data is an affine function of the
+Parameters), a list of parameter assignments and one rung of the retry ladder, and returns
+one :class:`Answer` per assignment.  :class:`CvxpyBackend` solves them one after the other
+with cvxpy's solvers; a batched backend (a JAX interior-point method evaluating the affine
+map for all assignments at once) fits behind the same :meth:`Backend.solve`.  A backend
+never decides what is certified: the engine verifies every answer.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Callable, Mapping, Protocol, Sequence
+
+import cvxpy as cp
+import numpy as np
+
+from .errors import InputError
+
+SOLVERS = ("CLARABEL", "SCS")
+
+
+class TryOutcome(Enum):
+    """What one backend attempt produced (before any verification)."""
+
+    SOLVED = "solved"  #: a point is available
+    INFEASIBLE = "infeasible"  #: the solver claims infeasibility
+    FAILED = "failed"  #: neither
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One rung of the retry ladder: a solver name and its options."""
+
+    solver: str
+    options: Mapping = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Answer:
+    """What one attempt at one point returned; ``values`` (scaled coordinates) when SOLVED."""
+
+    outcome: TryOutcome
+    solver_status: str  #: the backend's own word: for the notes, never for a decision
+    values: tuple | None = None  #: values of the variables asked for, in that order
+    seconds: float = 0.0
+
+
+class Backend(Protocol):
+    """Solves a compiled problem at many parameter assignments, one ladder rung at a time."""
+
+    name: str
+
+    def attempts(self, solver: str) -> Sequence[Attempt]:
+        """The retry ladder for ``solver`` ('auto' or one name); InputError if unknown."""
+
+    def solve(self, problem: cp.Problem, assignments: Sequence[Mapping], attempt: Attempt,
+              read: Sequence[cp.Variable]) -> list[Answer]:
+        """One :class:`Answer` per assignment (Parameter → value), values of ``read``."""
+
+
+#: Clarabel's exponential cone (logdet) sometimes stops with a NumericalError at default
+#: settings and converges with shorter steps, without equilibration or at looser tolerances;
+#: every answer is verified anyway.  SCS (first order) rarely verifies here; it is the last
+#: resort, at tight tolerance (it solved projections Clarabel had declared infeasible).
+_LADDER = {
+    "CLARABEL": (Attempt("CLARABEL"),
+                 Attempt("CLARABEL", {"max_step_fraction": 0.9}),
+                 Attempt("CLARABEL", {"equilibrate_enable": False}),
+                 Attempt("CLARABEL", {"tol_gap_rel": 1e-4, "tol_gap_abs": 1e-4, "tol_feas": 1e-6})),
+    "SCS": (Attempt("SCS", {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 10000}),),
+}
+_CVXPY_OUTCOME = {cp.OPTIMAL: TryOutcome.SOLVED, cp.OPTIMAL_INACCURATE: TryOutcome.SOLVED,
+                  cp.INFEASIBLE: TryOutcome.INFEASIBLE,
+                  cp.INFEASIBLE_INACCURATE: TryOutcome.INFEASIBLE}
+
+
+class CvxpyBackend:
+    """cvxpy's own solvers, one assignment after the other."""
+
+    name = "cvxpy"
+
+    def attempts(self, solver: str) -> Sequence[Attempt]:
+        order = SOLVERS if solver in (None, "auto") else (str(solver).upper(),)
+        if order[0] not in SOLVERS:
+            raise InputError(f"unknown solver {solver!r}; use auto, {', '.join(SOLVERS)}")
+        return [a for name in order for a in _LADDER[name]]
+
+    def solve(self, problem, assignments, attempt, read):
+        out = []
+        for values in assignments:
+            for par, v in values.items():
+                par.value = v
+            t0 = time.perf_counter()
+            try:
+                with warnings.catch_warnings():  # "may be inaccurate": the verification decides
+                    warnings.simplefilter("ignore")
+                    problem.solve(solver=attempt.solver, **attempt.options)
+            except cp.error.SolverError as e:
+                word = str(e).split(".")[0][:60]  # cvxpy's "Solver 'X' failed"
+                out.append(Answer(TryOutcome.FAILED, f"solver_error ({word})",
+                                  seconds=time.perf_counter() - t0))
+                continue
+            outcome = _CVXPY_OUTCOME.get(problem.status, TryOutcome.FAILED)
+            vals = tuple(None if v.value is None else np.array(v.value) for v in read)
+            if outcome is TryOutcome.SOLVED and any(v is None for v in vals):
+                outcome = TryOutcome.FAILED
+            out.append(Answer(outcome, str(problem.status),
+                              vals if outcome is TryOutcome.SOLVED else None,
+                              time.perf_counter() - t0))
+        return out
+
+
+BACKENDS: dict[str, Callable[[], Backend]] = {"cvxpy": CvxpyBackend}
