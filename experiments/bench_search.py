@@ -17,9 +17,12 @@ import platform
 import time
 from pathlib import Path
 
-import search.evaluate as ev
-from search.executors import SolvePool
-from search.ga import SearchConfig, run_search
+import jaxsusp
+
+jaxsusp.configure()  # float64 and one XLA host device per core, before any array
+import search.evaluate as ev  # noqa: E402
+from search.executors import SolvePool  # noqa: E402
+from search.ga import SearchConfig, run_search  # noqa: E402
 
 
 def main() -> None:
@@ -27,11 +30,11 @@ def main() -> None:
     ap.add_argument("--population", type=int, default=16)
     ap.add_argument("--generations", type=int, default=4)
     ap.add_argument("--workers", type=int, default=None)
-    ap.add_argument("--duration", type=float, default=5.0)
+    ap.add_argument("--scenarios", default="train", help="scenario set (preset or file)")
     ap.add_argument("--out", default="results/bench_search.json")
     args = ap.parse_args()
     cfg = SearchConfig(generations=args.generations, population=args.population, seed=0,
-                       duration=args.duration)
+                       scenarios=args.scenarios)
     sim_time, gen_times = [0.0], []
     real_sim = ev.simulate_records
 
@@ -72,7 +75,7 @@ def main() -> None:
         "workers": pool.workers,
         "ok": sum(r["status"] == "ok" for r in res.records),
         "config": {"population": args.population, "generations": args.generations,
-                   "duration": args.duration, "roads": list(cfg.roads)},
+                   "scenarios": args.scenarios},
         "machine": {"cpus": len(os.sched_getaffinity(0)), "python": platform.python_version()},
     }
     print(json.dumps(out))

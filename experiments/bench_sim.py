@@ -19,12 +19,16 @@ import sys
 import time
 from pathlib import Path
 
-import jaxsusp as js  # first: it sets up one XLA host device per core
-import jax
-import numpy as np
+import jaxsusp as js
 
-from jaxsusp.reference import reference_simulate
-from jaxsusp.simulate_diffrax import run_adaptive
+js.configure()  # float64 and one XLA host device per core, before any array
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxsusp.metrics import MetricsObserver  # noqa: E402
+from jaxsusp.reference import reference_simulate  # noqa: E402
+from jaxsusp.rollout import rollout  # noqa: E402
+from jaxsusp.solvers import Adaptive  # noqa: E402
 
 
 def gain_sets(n: int, seed: int = 0) -> np.ndarray:
@@ -47,7 +51,8 @@ def timed(fn, repeats: int = 1):
 def bench_diffrax(p, road, K, duration):
     """Tsit5 (adaptive, explicit), vmapped, same vector field: the diffrax alternative."""
     n = int(round(duration / 1e-3))
-    fn = jax.jit(jax.vmap(lambda k: run_adaptive(p, js.FuzzyPDC(k), road, 1e-3, n, "tsit5", 1e-8, 1e-10)[0].rms_accel))
+    solver = Adaptive("tsit5", 1e-8, 1e-10)
+    fn = jax.jit(jax.vmap(lambda k: rollout(p, js.FuzzyPDC(k), road, solver, MetricsObserver(1e-3), n, 1e-3)[0].rms_accel))
     return timed(lambda: np.asarray(fn(jax.numpy.asarray(K))))
 
 

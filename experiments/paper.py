@@ -1,4 +1,4 @@
-"""Reproduce Du & Zhang, figure by figure, and check the claims of SPEC §7.
+"""Reproduce Du & Zhang, figure by figure, and check the paper's claims about road (25).
 
 Writes into ``--out`` (default results/paper/): fig03_acceleration.png … fig08_membership.png
 (paper24 against passive and skyhook), fig09_paper26.png and fig10_paper27.png (sprung
@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-import jaxsusp as js  # first: it sets up one XLA host device per core
+import jaxsusp as js
 import matplotlib.pyplot as plt
 import numpy as np
 
@@ -26,7 +26,8 @@ from jaxsusp.plotting import color
 ROAD = "road (25)"
 TABLE_COLUMNS = ("rms_accel", "peak_accel", "rms_zs", "peak_zs", "max_deflection", "rms_tyre_load",
                  "max_force", "max_voltage", "saturation_fraction", "ts_violation", "valid")
-#: The plant of every run here (SPEC §1 defaults); limits and T-S bounds in figures come from it.
+#: The plant of every run here (Tables 1–2 defaults); limits and T-S bounds in figures come from it.
+js.configure()  # float64 and one XLA host device per core, before any array
 PLANT = js.plant_params()
 #: Result files of the tool's own designs, used when present: label -> (path, eps, rho).
 OWN_DESIGNS = {"search": Path("results/search/best.json"), "tuned": Path("results/tune/paper24/gains.json")}
@@ -118,7 +119,7 @@ def write_figures(out: Path, trajs: dict) -> list[Path]:
 
 
 def claims(m: dict) -> list[dict]:
-    """SPEC §7, each claim with the numbers that decide it."""
+    """The paper's claims (its Section 5, Figures 3–10), each with the numbers that decide it."""
     def row(claim, holds, numbers, why=""):
         return {"claim": claim, "holds": bool(holds), "measured": numbers, "note": why}
 
@@ -151,7 +152,7 @@ def claims(m: dict) -> list[dict]:
             "" if p27["saturation_fraction"] > 0.1 else
             f"our simulation of (27) on road (25) never reaches u_lim: saturating would take "
             f"{ulim / p27['max_voltage']:.2f}x the voltage we compute; the paper's Fig. 10 shows heavy "
-            f"saturation, which our model of SPEC §1 does not reproduce (model not bent to fit)"),
+            f"saturation, which our model of (1)–(4) does not reproduce (model not bent to fit)"),
         row(f"with (24), f stays inside [{fmin:g}, {fmax:g}]",
             fmin <= p24["f_min"] and p24["f_max"] <= fmax,
             f"f in [{p24['f_min']:.0f}, {p24['f_max']:.0f}]"),
@@ -174,7 +175,7 @@ def write_tables(out: Path, metrics: dict, rows: list[dict]) -> list[Path]:
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     md_path.write_text("\n".join(lines) + "\n")
     claims_md = out / "claims.md"
-    text = ["| claim (SPEC §7) | holds | measured | note |", "|---|---|---|---|"]
+    text = ["| claim (paper, Section 5) | holds | measured | note |", "|---|---|---|---|"]
     text += [f"| {r['claim']} | {'yes' if r['holds'] else '**no**'} | {r['measured']} | {r['note']} |" for r in rows]
     claims_md.write_text("\n".join(text) + "\n")
     (out / "claims.json").write_text(json.dumps(rows, indent=2))

@@ -1,7 +1,7 @@
-"""Ride against the γ budget (issue 6): certified tuning from paper24 at (0.516, 3.98e-5).
+"""Ride against the γ budget: certified tuning from paper24 at (0.516, 3.98e-5).
 
 Budgets 1.05, 1.3 and 2 × γ* (γ* from stage 1 of the synthesis) and unbounded; each run is
-:func:`search.tune.tune` with the default loss and training roads.  For every result the
+:func:`jaxsusp.tune.tune` with the default loss and training roads.  For every result the
 certificate is re-checked with :func:`jaxsusp.synthesis.certify`, and the ride is measured by
 the core simulator (:func:`jaxsusp.simulate.simulate_batch`) on road (25) over 5 s.
 Writes ``results/tune/tradeoff.csv`` and ``.png`` and prints the table.
@@ -17,13 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-import jaxsusp  # noqa: F401  (float64, host devices: before JAX is used)
+import jaxsusp
+
+jaxsusp.configure()  # float64 and one XLA host device per core, before any array
 from jaxsusp.controllers import load_gains
 from jaxsusp.params import plant_params
 from jaxsusp.roads import paper_road
 from jaxsusp.simulate import simulate_batch
 from jaxsusp.synthesis import certify, design
-from search.tune import TuneConfig, tune
+from jaxsusp.tune import TuneConfig, tune  # noqa: E402
 
 EPS, RHO = 0.516, 3.98e-5
 FACTORS = (1.05, 1.3, 2.0, None)  #: budgets as multiples of γ*; None: unbounded
@@ -51,7 +53,7 @@ def main() -> None:
     for f in FACTORS:
         b = None if f is None else f * gamma_star
         t = time.perf_counter()
-        r = tune(K0, TuneConfig(EPS, RHO, steps=steps, duration=duration, gamma_budget=b))
+        r = tune(K0, TuneConfig(EPS, RHO, steps=steps, duration=duration, gamma_budget=b, objective="rms"))
         sec = time.perf_counter() - t
         K = r.K if r.certified else K0
         c = certify(K[0], K[1], EPS, RHO)  # independent of the tuning loop

@@ -234,13 +234,24 @@ def flagged_metrics(shape, flags) -> Metrics:
                    flags=np.broadcast_to(np.asarray(flags), shape).copy())
 
 
+#: Most samples one run may ask for: an hour at 1 ms.  Memory does not grow with the horizon
+#: (the rollout folds samples), but time does: ~1e9 samples (``--duration 1e6``) would run for
+#: days, so such a request is refused up front with its size instead of starting.
+MAX_SAMPLES = 3_600_000
+
+
 def check_horizon(duration: float, dt: float) -> int:
-    """Number of samples n = duration/dt; :class:`InputError` unless 0 < dt <= duration."""
+    """Number of samples n = duration/dt; :class:`InputError` unless 0 < dt <= duration and
+    n ≤ :data:`MAX_SAMPLES`."""
     if not (np.isfinite(duration) and duration > 0):
         raise InputError(f"duration must be a positive number of seconds, got {duration}")
     if not (np.isfinite(dt) and 0 < dt <= duration):
         raise InputError(f"dt must be in (0, duration], got {dt}")
-    return int(round(duration / dt))
+    n = duration / dt
+    if n > MAX_SAMPLES:
+        raise InputError(f"duration {duration:g} s at dt {dt:g} s needs {n:.3g} samples; one run takes at "
+                         f"most {MAX_SAMPLES:.3g} ({MAX_SAMPLES * dt:g} s at this dt): split the horizon")
+    return int(round(n))
 
 
 def flag_reason(flags: int) -> str:

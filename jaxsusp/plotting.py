@@ -69,8 +69,32 @@ def plot_time_histories(
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    from .io import save_figure
+
+    return save_figure(fig, check_figure_path(path))
+
+
+def check_figure_path(path: str | Path) -> Path:
+    """A path a PNG figure can be written to, or :class:`InputError` saying why not (checked
+    before any work, so a long run never fails at its last step)."""
+    from .errors import InputError
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    if path.suffix.lower() != ".png":
+        raise InputError(f"figure {path}: the file name must end in .png")
+    if path.is_dir():
+        raise InputError(f"figure {path}: is a directory; give a file name such as {path / 'plot.png'}")
+    parent = path.parent
+    for anc in (parent, *parent.parents):
+        if anc.exists():
+            if not anc.is_dir():
+                raise InputError(f"figure {path}: {anc} is a file, not a directory")
+            break
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        probe = parent / f".{path.name}.probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise InputError(f"figure {path}: cannot write in {parent} ({e.strerror})") from None
     return path

@@ -53,6 +53,46 @@ def road_input(road: Road, t) -> tuple[Float[Array, ""], Float[Array, ""]]:
     return zr, w
 
 
+def bump_velocity(road: Road, t):
+    """The bump's part of w(t) [m/s]."""
+    s = (t - road.bump_start) / road.bump_duration
+    on = (s >= 0.0) & (s <= 1.0)
+    return jnp.where(on, 0.5 * road.bump_height * 2.0 * jnp.pi / road.bump_duration
+                     * jnp.sin(2.0 * jnp.pi * s), 0.0)
+
+
+class Phasors(eqx.Module):
+    """cos and sin of every sinusoid's phase 2π f_k t + φ_k at one time t, shape (M,) each.
+
+    A fixed-step integrator evaluates w at t, t + h/2, t + h, …: instead of M sines and
+    cosines per evaluation it rotates the phasors by the angle π f_k h (4 products each), and
+    re-evaluates them exactly once per sample interval so that rounding cannot accumulate
+    (measured: 200-component ISO roads then cost about a third as much).
+    """
+
+    cos: jnp.ndarray
+    sin: jnp.ndarray
+
+    @staticmethod
+    def at(road: Road, t) -> "Phasors":
+        arg = 2.0 * jnp.pi * road.freq * t + road.phase
+        return Phasors(jnp.cos(arg), jnp.sin(arg))
+
+    def rotate(self, rot: "Phasors") -> "Phasors":
+        """The phasors advanced by the angles of ``rot``."""
+        return Phasors(self.cos * rot.cos - self.sin * rot.sin, self.sin * rot.cos + self.cos * rot.sin)
+
+
+def half_step_rotation(road: Road, h) -> Phasors:
+    """The rotation by π f_k h: half a step ``h`` [s] of every sinusoid."""
+    return Phasors(jnp.cos(jnp.pi * road.freq * h), jnp.sin(jnp.pi * road.freq * h))
+
+
+def velocity_from_phasors(road: Road, z: Phasors, t):
+    """w(t) [m/s] from the phasors at ``t`` (the same sum as :func:`road_input`)."""
+    return jnp.sum(road.amp * 2.0 * jnp.pi * road.freq * z.cos) + bump_velocity(road, t)
+
+
 def paper_road() -> Road:
     """Road (25): z_r = 0.0254 sin 2πt + 0.005 sin 10.5πt + 0.001 sin 21.5πt [m]."""
     return Road(

@@ -21,7 +21,7 @@ from .controllers import Controller
 from .dynamics import Sample, observe, plant_matrices, vector_field
 from .metrics import FLAG_STEP_FAILURE, Observer
 from .params import PlantParams
-from .roads import Road, road_input
+from .roads import Phasors, Road, half_step_rotation, road_input, velocity_from_phasors
 from .solvers import RK4, Adaptive, diffrax_solver, rk4_step
 
 
@@ -71,35 +71,45 @@ def rollout(plant: PlantParams, controller: Controller, road: Road, solver: RK4 
 
 
 def _rk4_scan(field, sample, road, substeps, observer, n_steps, dt, record, block):
-    """Scan over sample intervals, ``substeps`` RK4 steps each; the road velocity at a step's
-    end is carried into the next step (it is the next step's start)."""
+    """Scan over sample intervals, ``substeps`` RK4 steps each.  The road velocity at a step's
+    end is carried into the next step (it is the next step's start), and within an interval
+    the sinusoids' phasors are rotated by half steps (:class:`jaxsusp.roads.Phasors`)."""
     static = isinstance(substeps, int)
     h = dt / substeps
     unroll = {"unroll": min(substeps, 8)} if static else {}
+    rot = half_step_rotation(road, h)
 
-    def interval(carry, k):
-        x, w, acc = carry
+    def interval(carry, _):
+        k, x, w, acc = carry
         t0 = k * dt
 
-        def body(j, xw):
-            return rk4_step(field, road, xw[0], t0 + j * h, h, xw[1])
+        def body(j, state):
+            x, w, z = state
+            t = t0 + j * h
+            zm = z.rotate(rot)
+            z1 = zm.rotate(rot)
+            wm = velocity_from_phasors(road, zm, t + 0.5 * h)
+            w1 = velocity_from_phasors(road, z1, t + h)
+            return rk4_step(field, x, h, w, wm, w1), w1, z1
 
-        x, w = jax.lax.fori_loop(0, substeps, body, (x, w), **unroll)
+        x, w, _ = jax.lax.fori_loop(0, substeps, body, (x, w, Phasors.at(road, t0)), **unroll)
         s = sample(x, t0 + dt)
-        return (x, w, observer.update(acc, s)), ((x, s) if record else None)
+        return (k + 1, x, w, observer.update(acc, s)), ((x, s) if record else None)
 
-    carry = (jnp.zeros(6), road_input(road, 0.0)[1], observer.init())
+    # The sample index rides in the carry (no length-n array of indices: a long horizon
+    # costs time, not memory).
+    carry = (jnp.asarray(0), jnp.zeros(6), road_input(road, 0.0)[1], observer.init())
     if block is None:
-        (_, _, acc), ys = jax.lax.scan(interval, carry, jnp.arange(n_steps))
+        (_, _, _, acc), ys = jax.lax.scan(interval, carry, None, length=n_steps)
         return acc, ys
     if record or n_steps % block:
         raise ValueError(f"checkpoint_block {block} must divide n_steps {n_steps}, without record")
 
     @jax.checkpoint
-    def run_block(carry, b):
-        return jax.lax.scan(interval, carry, b * block + jnp.arange(block))[0], None
+    def run_block(carry, _):
+        return jax.lax.scan(interval, carry, None, length=block)[0], None
 
-    (_, _, acc), _ = jax.lax.scan(run_block, carry, jnp.arange(n_steps // block))
+    (_, _, _, acc), _ = jax.lax.scan(run_block, carry, None, length=n_steps // block)
     return acc, None
 
 

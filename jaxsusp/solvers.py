@@ -15,7 +15,6 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 
-from .roads import road_input
 
 
 class RK4(eqx.Module):
@@ -33,20 +32,14 @@ class Adaptive(eqx.Module):
     max_steps: int = 200_000  #: a run that needs more is flagged, never returned as valid
 
 
-def rk4_step(field, road, x, t, h, w0=None):
-    """One RK4 step of ``ẋ = field(x, w(t))`` from ``t`` [s] with step ``h`` [s].
-
-    Returns (x(t+h), w(t+h)).  ``w0`` (the road velocity at ``t``) may be passed in from the
-    previous step, whose end it was: one road evaluation saved per step.
-    """
-    w0 = road_input(road, t)[1] if w0 is None else w0
-    wm = road_input(road, t + 0.5 * h)[1]
-    w1 = road_input(road, t + h)[1]
+def rk4_step(field, x, h, w0, wm, w1):
+    """One RK4 step of ``ẋ = field(x, w)`` with step ``h`` [s], given the road velocity at the
+    step's start, middle and end [m/s]."""
     k1 = field(x, w0)
     k2 = field(x + 0.5 * h * k1, wm)
     k3 = field(x + 0.5 * h * k2, wm)
     k4 = field(x + h * k3, w1)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), w1
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
 def diffrax_solver(method: str):

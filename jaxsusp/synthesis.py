@@ -19,7 +19,6 @@ invariant ellipsoid lies in the ±800 N T-S region (``ellipsoid_in_region=True``
 from __future__ import annotations
 
 import time
-import types
 from dataclasses import dataclass, field
 
 import cvxpy as cp
@@ -324,29 +323,6 @@ class CertifyProblem:
         return DesignResult(eps=eps, rho=rho, outcome=s.status, K=K, criterion="certify",
                             solve_time=time.perf_counter() - t0, reason="; ".join(s.notes),
                             force_region=E.force_region, **_certificate(s))
-
-
-class LMIProblem(LMIEngine):
-    """Deprecated: the free-gain engine under its old name, for search/tune.py's Projector
-    until it moves to :mod:`jaxsusp.projection`.  ``par.set`` writes the (ε, ρ_p) Parameters
-    and :meth:`certificate` reads the variables' values after a solve the caller ran."""
-
-    def __init__(self, p: PlantParams | None = None, scaling=None):
-        super().__init__(p, scaling)
-
-        def set_(par, eps, rho, ulim):
-            par.a.value = 0.5 * (1.0 + eps)
-            par.b.value = (2.0 / (1.0 - eps)) ** 2
-            par.c.value = (ulim / eps) ** 2 / rho * (1.0 - TIGHTEN_23)
-
-        self.par.set = types.MethodType(set_, self.par)
-
-    def certificate(self) -> tuple[np.ndarray, np.ndarray, float, float]:
-        """(Q (6,6), Y (2,6), μ, γ) in original coordinates: Q = T Q̃ T, Y = Ỹ T."""
-        T, Qt = self.T, self.Q.value
-        Q = T[:, None] * 0.5 * (Qt + Qt.T) * T[None, :]
-        Y = np.vstack([Y.value * T[None, :] for Y in self.Y])
-        return Q, Y, float(self.mu.value), float(np.sqrt(max(self.g.value, 0.0)))
 
 
 _CACHE: dict = {}

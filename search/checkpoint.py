@@ -8,39 +8,17 @@ Pareto plot.  A crash at any moment leaves the previous complete version of each
 
 from __future__ import annotations
 
-import csv
-import io
-import json
 import math
-import os
 import pickle
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from jaxsusp.errors import InputError
+from jaxsusp.io import nan_to_none, write_atomic, write_csv, write_json  # noqa: F401 (re-exported)
 
 CHECKPOINT = "checkpoint.pkl"
 CHECKPOINT_VERSION = 1
-
-
-def write_atomic(path: str | Path, data: bytes | str) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    raw = data.encode() if isinstance(data, str) else data
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(raw)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def save_checkpoint(run_dir: str | Path, state: dict) -> Path:
@@ -87,34 +65,3 @@ def records_table(records: list[dict]) -> tuple[list[str], list[list]]:
     return header, rows
 
 
-def write_csv(path: str | Path, header: list[str], rows: list[list]) -> Path:
-    """A CSV file, atomically."""
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    w.writerows(rows)
-    return write_atomic(path, buf.getvalue())
-
-
-def write_json(path: str | Path, obj) -> Path:
-    """A JSON file (NaN written as null), atomically."""
-    return write_atomic(path, json.dumps(_nan_to_none(obj), indent=2, allow_nan=False) + "\n")
-
-
-def nan_to_none(v):
-    """``v`` with every non-finite float (nested in dicts, lists, arrays) replaced by None."""
-    return _nan_to_none(v)
-
-
-def _nan_to_none(v):
-    if isinstance(v, dict):
-        return {k: _nan_to_none(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_nan_to_none(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _nan_to_none(v.tolist())
-    if isinstance(v, np.generic):
-        v = v.item()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v

@@ -1,7 +1,8 @@
 """``jaxsusp search`` and ``jaxsusp grid``: plugin sub-commands of the jaxsusp console script.
 
 Registered in pyproject.toml under ``[project.entry-points."jaxsusp.commands"]``; the core
-package never imports this one.
+package never imports this one.  Heavy libraries (pymoo, dask, the LMI stack) are imported
+when a command runs, not when its parser is built.
 """
 
 from __future__ import annotations
@@ -14,13 +15,8 @@ import sys
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-from jaxsusp.cli import emit
-from jaxsusp.controllers import gains_json
 from jaxsusp.errors import InputError
-
-from .checkpoint import nan_to_none, write_json
-from .executors import DEFAULT_TIME_LIMIT
-from .ga import DEFAULT_GENERATIONS, DEFAULT_POPULATION, EPS_BOUNDS, LOG_RHO_BOUNDS, SearchConfig
+from jaxsusp.parsing import number_type, optional_number_type, parse_assignments
 
 DEFAULT_OUT = "results/search"
 PACKAGES = ("jaxsusp", "jax", "jaxlib", "numpy", "scipy", "pymoo", "cvxpy", "clarabel", "scs",
@@ -28,33 +24,43 @@ PACKAGES = ("jaxsusp", "jax", "jaxlib", "numpy", "scipy", "pymoo", "cvxpy", "cla
 
 
 def _common(p) -> None:
-    p.add_argument("--road", action="append", metavar="NAME",
-                   help="road of the set (repeatable): paper | iso-A..iso-H | bump (default paper)")
-    p.add_argument("--road-seed", type=int, default=0, help="seed of ISO roads (default 0)")
-    p.add_argument("--speed", type=float, default=20.0, help="vehicle speed of ISO roads [m/s]")
-    p.add_argument("--duration", type=float, default=5.0, help="simulated horizon [s] (default 5)")
-    p.add_argument("--stiff", default="flag", help="designs too stiff for the fixed-step path: "
-                   "flag (ranked last, default) | implicit (simulated, minutes each)")
-    p.add_argument("--executor", default="local", help="local (process pool, default) | dask")
+    p.add_argument("--scenarios", default="train", metavar="NAME|FILE",
+                   help="scenario set designs are ranked on: train | validation | a JSON/TOML file (default train)")
+    p.add_argument("--objectives", default="comfort", choices=("comfort", "mission"),
+                   help="comfort: W_k RMS against RMS tyre-load ratio (default); mission: RMS accel. and saturation")
+    p.add_argument("--max-saturation", type=optional_number_type("--max-saturation", lo=0, hi=1), default=0.01,
+                   metavar="S", help="constraint on every scenario: share of time |u| > u_lim (default 0.01; 'none')")
+    p.add_argument("--min-cert-validity", type=optional_number_type("--min-cert-validity", lo=0, hi=1),
+                   default=0.99, metavar="V", help="constraint on every scenario: share of time with |F_a| <= 800 N "
+                   "and |u| <= u_lim/eps (default 0.99; 'none')")
+    p.add_argument("--max-force", type=optional_number_type("--max-force", positive=True), default=None, metavar="N",
+                   help="constraint on every scenario: max |F_a| [N] (default none)")
+    p.add_argument("--no-tyre-contact", action="store_true", help="drop the tyre-contact constraint")
+    p.add_argument("--no-travel", action="store_true", help="drop the travel (rattle space) constraint")
+    p.add_argument("--stiff", default="flag", choices=("flag", "implicit"),
+                   help="designs too stiff for the fixed-step path: flag (ranked last, default) | implicit")
+    p.add_argument("--executor", default="local", choices=("local", "dask"), help="local process pool | dask")
     p.add_argument("--scheduler", metavar="ADDR", help="dask scheduler address (with --executor dask)")
-    p.add_argument("--workers", type=int, help="local worker processes (default: CPU count)")
-    p.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT, help="per solve [s]")
+    p.add_argument("--workers", type=number_type("--workers", lo=1, integer=True), help="local worker processes")
+    p.add_argument("--time-limit", type=number_type("--time-limit", positive=True, hi=86400), default=120.0,
+                   help="per solve [s]")
     p.add_argument("--synth", action="append", metavar="NAME=VALUE",
-                   help="keyword option of the synthesis (repeatable), e.g. criterion=h2")
+                   help="option of the synthesis (repeatable): criterion, delta, solver, ellipsoid_in_region")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def register_search(sub) -> None:
-    p = sub.add_parser("search", help="genetic search over (eps, rho_p): certified designs ranked")
-    p.add_argument("--generations", type=int, default=DEFAULT_GENERATIONS)
-    p.add_argument("--population", type=int, default=DEFAULT_POPULATION)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--eps-range", type=float, nargs=2, default=EPS_BOUNDS, metavar=("LO", "HI"))
-    p.add_argument("--log-rho-range", type=float, nargs=2, default=LOG_RHO_BOUNDS, metavar=("LO", "HI"))
-    p.add_argument("--max-force", type=_limit, default=800.0, metavar="N",
-                   help="rank only designs with max |F_a| <= N [N] (default 800: the T-S region, "
-                        "where the certificate holds; 'none' to disable)")
-    p.add_argument("--max-saturation", type=_limit, metavar="S", help="rank only designs saturating <= this share")
+    p = sub.add_parser("search", help="genetic search over (eps, rho_p, delta): certified designs ranked")
+    p.add_argument("--generations", type=number_type("--generations", lo=1, hi=10000, integer=True), default=15)
+    p.add_argument("--population", type=number_type("--population", lo=2, hi=4096, integer=True), default=24)
+    p.add_argument("--seed", type=number_type("--seed", lo=0, integer=True), default=0)
+    p.add_argument("--eps-range", type=number_type("--eps-range"), nargs=2, default=(0.01, 0.99), metavar=("LO", "HI"))
+    p.add_argument("--log-rho-range", type=number_type("--log-rho-range"), nargs=2, default=(-8.0, 2.0),
+                   metavar=("LO", "HI"))
+    p.add_argument("--delta-range", type=number_type("--delta-range", lo=0), nargs=2, default=(0.02, 1.0),
+                   metavar=("LO", "HI"), help="stage-2 gamma budget: gamma <= (1 + delta) gamma*")
+    p.add_argument("--validation", default="validation", metavar="NAME|FILE|none",
+                   help="held-out scenario set the non-dominated designs are re-run on (default validation)")
     p.add_argument("--out", metavar="DIR", help=f"run directory (default {DEFAULT_OUT})")
     p.add_argument("--resume", metavar="DIR", help="continue the run checkpointed in DIR")
     p.add_argument("--overwrite", action="store_true", help="start afresh in a DIR that holds a run")
@@ -64,49 +70,50 @@ def register_search(sub) -> None:
 
 def register_grid(sub) -> None:
     p = sub.add_parser("grid", help="design-space heat map over eps x log10 rho_p")
-    p.add_argument("--n-eps", type=int, default=40)
-    p.add_argument("--n-rho", type=int, default=40)
-    p.add_argument("--eps-range", type=float, nargs=2, default=None, metavar=("LO", "HI"))
-    p.add_argument("--log-rho-range", type=float, nargs=2, default=None, metavar=("LO", "HI"))
+    p.add_argument("--n-eps", type=number_type("--n-eps", lo=1, hi=1000, integer=True), default=40)
+    p.add_argument("--n-rho", type=number_type("--n-rho", lo=1, hi=1000, integer=True), default=40)
+    p.add_argument("--eps-range", type=number_type("--eps-range"), nargs=2, default=None, metavar=("LO", "HI"))
+    p.add_argument("--log-rho-range", type=number_type("--log-rho-range"), nargs=2, default=None, metavar=("LO", "HI"))
+    p.add_argument("--delta", type=number_type("--delta", lo=0, hi=100), default=None,
+                   help="stage-2 gamma budget of every cell (default: the synthesis default)")
     p.add_argument("--search", metavar="DIR", help="overlay the Pareto set of this search run")
-    p.add_argument("--max-force", type=_limit, default=800.0, metavar="N",
-                   help="'best' only among cells with max |F_a| <= N [N] (default 800; 'none')")
     p.add_argument("--out", metavar="DIR", default="results/grid", help="output directory")
     _common(p)
     p.set_defaults(func=run_grid_cmd)
 
 
-def _limit(text: str) -> float | None:
-    if text.lower() == "none":
-        return None
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number or 'none', got {text!r}") from None
+def _envelope(args):
+    from .evaluate import Envelope
+
+    return Envelope(max_saturation=args.max_saturation, min_cert_validity=args.min_cert_validity,
+                    tyre_contact=not args.no_tyre_contact, travel=not args.no_travel, max_force=args.max_force)
 
 
-def _synth_options(items) -> dict:
-    out = {}
-    for item in items or []:
-        name, sep, value = item.partition("=")
-        if not sep or not name:
-            raise InputError(f"--synth expects NAME=VALUE, got {item!r}")
-        try:
-            out[name] = float(value)
-        except ValueError:
-            out[name] = value
-    return out
+def _config(args):
+    from .ga import SearchConfig
 
-
-def _config(args) -> SearchConfig:
+    validation = None if str(args.validation).lower() == "none" else args.validation
     return SearchConfig(
         generations=args.generations, population=args.population, seed=args.seed,
         eps_bounds=tuple(args.eps_range), log_rho_bounds=tuple(args.log_rho_range),
-        roads=tuple(args.road or ("paper",)), road_seed=args.road_seed, speed=args.speed,
-        duration=args.duration, stiff=args.stiff, synth_options=_synth_options(args.synth),
-        time_limit=args.time_limit, limits={k: v for k, v in (("max_force", args.max_force),
-                                                               ("max_saturation", args.max_saturation)) if v is not None},
-    ).validate()
+        delta_bounds=tuple(args.delta_range), scenarios=args.scenarios, validation=validation,
+        objectives=args.objectives, envelope=_envelope(args), stiff=args.stiff,
+        synth_options=parse_assignments(args.synth, "--synth", numeric=False), time_limit=args.time_limit,
+    ).check()
+
+
+def check_out_dir(out: Path, what: str = "--out") -> Path:
+    """Refuse an output path that is a file or cannot be written, before any work."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{what} {out}: exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".jaxsusp-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise InputError(f"{what} {out}: cannot write there ({e.strerror})") from None
+    return out
 
 
 def versions() -> dict:
@@ -120,125 +127,141 @@ def versions() -> dict:
 
 
 def design_summary(r: dict) -> dict:
-    """The JSON view of one ranked record: eps, rho, gamma, K1, K2, metrics, certified."""
-    return {"eps": r["eps"], "rho": r["rho"], "gamma": r["gamma"], "K1": r["K"][0].tolist(),
-            "K2": r["K"][1].tolist(), "rms_accel": r["rms_accel"],
-            "saturation_fraction": r["saturation_fraction"], "max_force": r["max_force"],
-            "ts_violation": r["ts_violation"], "certified": True}
+    """The JSON view of one ranked record (both rankings' metrics, the certificate's scope)."""
+    keys = ("eps", "rho", "delta", "gamma", "wk_rms_accel", "rms_tyre_ratio", "rms_accel",
+            "saturation_fraction", "worst_saturation", "worst_cert_violation", "max_force",
+            "max_deflection", "guaranteed_road_energy", "ellipsoid_in_ts_region")
+    return {**{k: r.get(k) for k in keys}, "K1": r["K"][0].tolist(), "K2": r["K"][1].tolist(),
+            "certified": True}
 
 
-def _progress_bar(total: int, start: int):
+def _progress_bar(total_evals: int, done: int, desc: str):
+    """A tqdm bar counted in evaluations (solves), updated as each solve lands."""
     from tqdm import tqdm
 
-    bar = tqdm(total=total, initial=start, desc="search", unit="gen", file=sys.stderr, dynamic_ncols=True)
-
-    def update(gen: int, records: list[dict]) -> None:
-        ok = [r for r in records if r["status"] == "ok"]
-        best = min((r["rms_accel"] for r in ok), default=math.nan)
-        bar.set_postfix(evals=len(records), feasible=f"{len(ok) / max(len(records), 1):.0%}",
-                        best_rms=f"{best:.4f}", refresh=False)
-        bar.update(1)
-
-    return bar, update
+    return tqdm(total=total_evals, initial=done, desc=desc, unit="eval", file=sys.stderr, dynamic_ncols=True)
 
 
 def run_search_cmd(args: argparse.Namespace) -> int:
-    from .evaluate import baseline_metrics
+    from .checkpoint import load_checkpoint, nan_to_none, write_json
     from .ga import run_search
+    from .validation import (baselines, choose_best, markdown, plot_front, scenario_markdown, table_rows,
+                             validate_front)
 
     if args.resume and args.out and Path(args.out) != Path(args.resume):
         raise InputError("--out and --resume name different directories: give one")
     out = Path(args.resume or args.out or DEFAULT_OUT)
     cfg = _config(args)
-    start = 0
+    start, total = 0, cfg.generations
     if args.resume:
-        from .checkpoint import load_checkpoint
-
         state = load_checkpoint(out)
         start = int(state["generation"])
         total = max(int(state["config"]["generations"]), cfg.generations)
-    else:
-        total = cfg.generations
-    if not args.resume and not args.overwrite and (out / "checkpoint.pkl").exists():
+    elif not args.overwrite and (out / "checkpoint.pkl").exists():
         raise InputError(f"{out} already holds a run: use --resume {out}, --overwrite or another --out")
+    check_out_dir(out)
     started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    bar, update = _progress_bar(total, start)
+    bar = _progress_bar(total * cfg.population, start * cfg.population, "search")
+
+    def update(gen, records):
+        ok = [r for r in records if r["status"] == "ok"]
+        best = min((r["wk_rms_accel"] for r in ok), default=math.nan)
+        bar.set_postfix(gen=gen, ranked=f"{len(ok)}/{len(records)}", best_wk=f"{best:.4f}", refresh=True)
+
     try:
         res = run_search(cfg, out, resume=bool(args.resume), progress=update, executor=args.executor,
-                         scheduler=args.scheduler, workers=args.workers)
+                         scheduler=args.scheduler, workers=args.workers, on_solved=lambda *a: bar.update(1))
     finally:
         bar.close()
-    base = baseline_metrics(res.config.sim_setup())
-    pareto = [design_summary(r) for r in res.pareto]
-    best = pareto[0] if pareto else None
-    result = {"best": best, "pareto": pareto, "evaluations": len(res.records),
-              "generations": res.generations_done, "seconds": round(res.seconds, 1),
-              "baselines": base, "out": str(out)}
+    cfg = res.config
+    train, valid = cfg.setup(), (cfg.validation_setup() if cfg.validation else None)
+    base = baselines(train, valid)
+    rows = validate_front(res.pareto, train, valid) if valid is not None else []
+    best, why = choose_best(rows, cfg.objectives) if valid is not None else (None, "no validation set")
+    flat = table_rows(rows, base)
+    write_json(out / "validation.json", {"rule": why, "rows": [
+        {"design": design_summary(r["design"]), "train": r["train"], "validation": r["validation"]} for r in rows],
+        "baselines": base})
+    from .checkpoint import write_atomic
+
+    write_atomic(out / "validation.md", "# Train against validation\n\n" + markdown(flat)
+                 + f"\nbest.json: {why}\n\n## Per validation scenario\n\n"
+                 + (scenario_markdown(best, base) if valid is not None else ""))
     if best is not None:
-        write_json(out / "best.json", gains_json(res.best["K"], **{k: v for k, v in best.items()
-                                                                    if k not in ("K1", "K2")}))
-    from dataclasses import asdict
+        from jaxsusp.controllers import gains_json
 
-    from .grid import plot_pareto
-
+        b = design_summary(best["design"])
+        write_json(out / "best.json", gains_json(best["design"]["K"], **{k: v for k, v in b.items() if k not in ("K1", "K2")},
+                                                 objectives=cfg.objectives, selected_by=why,
+                                                 validation_wk_rms_accel=best["validation"]["wk_rms_accel"]))
+    elif (out / "best.json").exists():
+        (out / "best.json").unlink()  # a stale best from an earlier run must not stand for this one
     write_json(out / "metadata.json", {
-        "versions": versions(), "seed": res.config.seed, "config": asdict(res.config),
-        "argv": sys.argv[1:], "executor": args.executor, "scheduler": args.scheduler,
-        "started": started, "seconds_this_call": res.seconds, "evaluations": len(res.records),
-        "generations_done": res.generations_done})
-    plot_pareto(res.records, res.pareto, base, out / "pareto.png")
-    emit(nan_to_none(result), args.json, _table(res, base))
-    return 0
-
-
-def _table(res, base) -> str:
-    lines = [f"{'design':<28} {'rms_accel':>10} {'saturation':>10} {'max_force':>10} {'gamma':>8}"]
-    for name, m in base.items():
-        sat = m["saturation_fraction"]
-        lines.append(f"{name:<28} {m['rms_accel']:10.4f} {'-' if math.isnan(sat) else f'{sat:.4f}':>10} "
-                     f"{m['max_force']:10.1f} {'':>8}")
-    for k, r in enumerate(res.pareto):
-        label = f"#{k + 1} eps={r['eps']:.3f} rho={r['rho']:.2e}"
-        lines.append(f"{label:<28} {r['rms_accel']:10.4f} {r['saturation_fraction']:10.4f} "
-                     f"{r['max_force']:10.1f} {r['gamma']:8.3f}")
+        "versions": versions(), "seed": cfg.seed, "config": nan_to_none(_asdict(cfg)), "argv": sys.argv[1:],
+        "executor": args.executor, "scheduler": args.scheduler, "started": started,
+        "seconds_this_call": res.seconds, "evaluations": len(res.records), "generations_done": res.generations_done,
+        "scenarios": train.scenario_set().as_dict(),
+        "validation_scenarios": valid.scenario_set().as_dict() if valid is not None else None})
+    plot_front(res.records, rows, base, cfg.objectives, out / "pareto.png")
+    pareto = [design_summary(r) for r in res.pareto]
+    result = {"best": design_summary(best["design"]) if best else None, "best_rule": why,
+              "best_validation": None if best is None else {k: best["validation"][k] for k in
+                                                            ("wk_rms_accel", "rms_tyre_ratio", "worst_saturation",
+                                                             "worst_cert_violation", "envelope_met")},
+              "pareto": pareto, "evaluations": len(res.records), "generations": res.generations_done,
+              "seconds": round(res.seconds, 1), "baselines": {k: {w: (None if v[w] is None else {
+                  m: v[w][m] for m in ("wk_rms_accel", "rms_tyre_ratio", "rms_accel", "worst_saturation")})
+                  for w in ("train", "validation")} for k, v in base.items()}, "out": str(out)}
     counts: dict[str, int] = {}
     for r in res.records:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
-    lines.append(f"{len(res.records)} evaluations in {res.generations_done} generations: "
-                 + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
-    return "\n".join(lines)
+    text = (markdown(flat) + f"\nbest.json: {why}\n" + f"{len(res.records)} evaluations in {res.generations_done} "
+            "generations: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) + f"\nfiles in {out}")
+    from jaxsusp.cli import emit
+
+    emit(nan_to_none(result), args.json, text)
+    return 0
+
+
+def _asdict(cfg) -> dict:
+    from dataclasses import asdict
+
+    return asdict(cfg)
 
 
 def run_grid_cmd(args: argparse.Namespace) -> int:
-    from .evaluate import SimSetup
+    from .checkpoint import nan_to_none
+    from .evaluate import EvalSetup, check_synth_options
     from .executors import SolvePool
     from .grid import GRID_EPS, GRID_LOG_RHO, grid_axes, plot_grid, read_pareto_csv, run_grid
 
     eps, log_rho = grid_axes(args.n_eps, args.n_rho, tuple(args.eps_range or GRID_EPS),
                              tuple(args.log_rho_range or GRID_LOG_RHO))
-    cfg = SearchConfig(roads=tuple(args.road or ("paper",)), road_seed=args.road_seed, speed=args.speed,
-                       duration=args.duration, stiff=args.stiff, time_limit=args.time_limit).validate()
+    setup = EvalSetup(args.scenarios, args.objectives, _envelope(args), 1e-3, args.stiff)
+    setup.scenario_set()
+    options = check_synth_options(parse_assignments(args.synth, "--synth", numeric=False))
+    if args.delta is not None:
+        options["delta"] = args.delta
     pareto = read_pareto_csv(args.search) if args.search else None
-    out = Path(args.out)
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(eps) * len(log_rho), desc="grid", unit="pt", file=sys.stderr, dynamic_ncols=True)
-    with SolvePool(args.executor, args.workers, args.scheduler, cfg.time_limit,
+    out = check_out_dir(Path(args.out))
+    bar = _progress_bar(len(eps) * len(log_rho), 0, "grid")
+    with SolvePool(args.executor, args.workers, args.scheduler, args.time_limit,
                    warm_module="jaxsusp.synthesis") as pool:
-        records = run_grid(eps, log_rho, pool, cfg.sim_setup(), out / "grid.csv",
-                           options=_synth_options(args.synth),
-                           on_chunk=lambda n, total: bar.update(n - bar.n))
+        records = run_grid(eps, log_rho, pool, setup, out / "grid.csv", options=options,
+                           on_solved=lambda *a: bar.update(1))
     bar.close()
     png = plot_grid(records, eps, log_rho, out / "grid.png", pareto,
-                    title=f"design space on road(s) {', '.join(cfg.roads)}, {cfg.duration:g} s")
+                    title=f"design space on scenario set {setup.scenario_set().name}")
     counts: dict[str, int] = {}
     for r in records:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
-    # The map shows every cell; "best" respects the force limit, as the search's ranking does.
-    ok = [r for r in records if r["status"] == "ok"
-          and (args.max_force is None or r["max_force"] <= args.max_force)]
-    best = min(ok, key=lambda r: r["rms_accel"], default=None)
+    # The map shows every cell; "best" is among the cells that meet the envelope.
+    ok = [r for r in records if r["status"] == "ok"]
+    key = "wk_rms_accel" if args.objectives == "comfort" else "rms_accel"
+    best = min(ok, key=lambda r: r[key], default=None)
     result = {"cells": len(records), "counts": counts, "csv": str(out / "grid.csv"), "png": str(png),
-              "best": design_summary(best) if best else None, "best_max_force_limit": args.max_force}
+              "best": design_summary(best) if best else None, "best_by": key}
+    from jaxsusp.cli import emit
+
     emit(nan_to_none(result), args.json)
     return 0

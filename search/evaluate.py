@@ -1,22 +1,32 @@
-"""Fitness of a set of design points (ε, ρ_p): synthesis per point, then one batched simulation.
+"""Fitness of design points (ε, ρ_p, δ): synthesis per point, then one batched simulation on a
+scenario set, objectives and the operating envelope's constraints.
 
 A *synthesis function* has the signature ``synth(eps, rho, **options) -> dict`` with keys
-``feasible`` (bool), ``verified`` (bool), ``gamma`` (float, NaN if none), ``K`` (``(2, 6)``
-gains [V/state unit] or ``None``), ``reason`` (str) and ``status`` (solver status).  The real
+``outcome`` (a :class:`jaxsusp.lmi.Status` value), ``gamma`` (float, NaN if none), ``K``
+(``(2, 6)`` gains or ``None``), ``reason`` and ``status`` (text), and optionally
+``guaranteed_road_energy`` and ``ellipsoid_in_ts_region`` (the certificate's scope).  The real
 one is :func:`synthesize`, the single adapter to :mod:`jaxsusp.synthesis`; tests inject fakes.
 
-Every point becomes one *record*, a flat dict (one row of designs.csv).  ``status`` is one of
+Every point becomes one *record*, a flat dict (one row of designs.csv), whose ``status`` is
 
-* ``ok``: synthesised, certificate verified, simulation valid on every road: ranked;
+* ``ok``: certificate verified, every scenario simulated validly, every envelope constraint
+  met on every scenario: ranked;
+* ``constrained``: certified and valid, but a constraint fails on some scenario (``reason``
+  names the constraint and the scenario);
+* ``invalid``: a run left the model's validity (flags: divergence, |F_a| ≥ P_s·A_s, tyre
+  lift-off, ...);
 * ``infeasible`` / ``unverified``: the LMIs have no (verified) solution at this point;
-* ``error`` / ``timeout`` / ``crash``: the solve produced nothing (see ``reason``);
-* ``invalid``: certified, but a simulation left the model's validity (``reason`` says how).
+* ``error`` / ``timeout`` / ``crash``: the solve produced nothing.
 
-Only ``ok`` records are ranked; the others are ranked last with their reason.
+Only ``ok`` records are ranked; NSGA-II sees the others through pymoo's constraint handling
+(constraint violation, not penalties on the objectives), so they rank after every ``ok`` one.
+Every record carries both rankings' metrics: comfort (mean W_k RMS, mean RMS tyre-load ratio)
+and the mission's (mean RMS acceleration, mean saturation).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 import warnings
@@ -24,38 +34,123 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from jaxsusp.metrics import flag_reason
-from jaxsusp.params import plant_params
-from jaxsusp.roads import make_road, stack_roads
-from jaxsusp.simulate import simulate_batch
+from jaxsusp.metrics import FLAG_TYRE_LIFT, flag_reason
+from jaxsusp.params import static_tyre_load
 
 from .executors import SolvePool, TaskFailure
 
-#: Metrics copied into each record (mean over roads; rms_accel also per road).
-RECORD_METRICS = ("rms_accel", "saturation_fraction", "max_force", "max_deflection", "peak_accel",
-                  "rms_zs", "max_voltage", "ts_violation")
 OK = "ok"
+#: The two objectives of each ranking, both minimised, as record keys (means over the set).
+OBJECTIVE_SETS = {
+    "comfort": ("wk_rms_accel", "rms_tyre_ratio"),  # ISO 2631-1 comfort against road holding
+    "mission": ("rms_accel", "saturation_fraction"),  # simulated RMS acceleration and saturation
+}
+#: Metrics recorded as means over the scenarios.
+MEAN_METRICS = ("wk_rms_accel", "rms_accel", "rms_tyre_ratio", "saturation_fraction", "cert_violation",
+                "peak_accel", "rms_zs", "max_voltage", "max_force", "max_deflection", "ts_violation")
+#: Value given to unranked records without finite metrics (pymoo needs finite numbers).
+PENALTY = 1e6
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """Hard constraints, each required on EVERY scenario of the set (None: not imposed)."""
+
+    max_saturation: float | None = 0.01  #: share of time with |u| > u_lim
+    min_cert_validity: float | None = 0.99  #: share of time with |F_a| ≤ 800 N and |u| ≤ u_lim/ε
+    tyre_contact: bool = True  #: peak k_t·|x2| ≤ static load wherever passive keeps contact
+    travel: bool = True  #: max |z_s − z_u| ≤ the plant's rattle space
+    max_force: float | None = None  #: max |F_a| [N]
+
+    def names(self) -> list[str]:
+        return [n for n, on in (("saturation", self.max_saturation is not None),
+                                ("certificate validity", self.min_cert_validity is not None),
+                                ("tyre contact", self.tyre_contact), ("travel", self.travel),
+                                ("force", self.max_force is not None)) if on]
+
+
+@dataclass(frozen=True)
+class EvalSetup:
+    """What a generation is simulated on and ranked by."""
+
+    scenarios: str = "train"  #: scenario set: a preset name or a JSON/TOML file
+    objectives: str = "comfort"  #: a key of OBJECTIVE_SETS
+    envelope: Envelope = field(default_factory=Envelope)
+    dt: float = 1e-3  #: [s]
+    #: designs too stiff for the fixed-step path: ``flag`` (ranked last) or ``implicit``
+    stiff: str = "flag"
+
+    def scenario_set(self):
+        return _scenario_set(self.scenarios)
+
+
+@functools.lru_cache(maxsize=16)
+def _scenario_set(spec: str):
+    from jaxsusp.scenarios import load_scenarios
+
+    return load_scenarios(spec)
+
+
+@functools.lru_cache(maxsize=16)
+def passive_contact(spec: str, dt: float = 1e-3) -> tuple[bool, ...]:
+    """Per scenario: does the passive car keep its tyre on the road (peak load ≤ static)?"""
+    from jaxsusp.controllers import Passive
+    from jaxsusp.simulate import simulate
+
+    out = []
+    for sc in _scenario_set(spec):
+        m, _ = simulate(sc.params(), Passive(), sc.road.build(), sc.duration, dt)
+        out.append(bool(float(m.peak_tyre_load) <= float(static_tyre_load(sc.params()))))
+    return tuple(out)
+
+
+#: Options of :func:`synthesize` a search may set (``--synth NAME=VALUE``), with their parsers.
+SYNTH_OPTIONS = ("criterion", "delta", "solver", "ellipsoid_in_region")
+
+
+def check_synth_options(options: dict) -> dict:
+    """Validated synthesis options: unknown names and bad values are an :class:`InputError`
+    before any solve (otherwise every evaluation of a run would fail the same way)."""
+    from jaxsusp.errors import InputError
+    from jaxsusp.parsing import parse_number
+    from jaxsusp.synthesis import CRITERIA
+
+    out = {}
+    for name, value in (options or {}).items():
+        if name not in SYNTH_OPTIONS:
+            raise InputError(f"unknown synthesis option {name!r}: use {', '.join(SYNTH_OPTIONS)}")
+        if name == "criterion":
+            if str(value) not in ("min_gamma", *CRITERIA):
+                raise InputError(f"criterion must be one of min_gamma, {', '.join(CRITERIA)}; got {value!r}")
+            out[name] = str(value)
+        elif name == "delta":
+            out[name] = float(parse_number(value, "synthesis delta", lo=0.0, hi=100.0))
+        elif name == "solver":
+            if str(value).lower() not in ("auto", "clarabel", "scs"):
+                raise InputError(f"solver must be auto, clarabel or scs; got {value!r}")
+            out[name] = str(value).lower()
+        else:
+            text = str(value).lower()
+            if text not in ("true", "false", "1", "0", "1.0", "0.0"):
+                raise InputError(f"ellipsoid_in_region must be true or false; got {value!r}")
+            out[name] = text in ("true", "1", "1.0")
+    return out
 
 
 def synthesize(eps: float, rho: float, **options) -> dict:
-    """Adapter to :func:`jaxsusp.synthesis.design`: the one place that knows its API.
-
-    Returns the synthesis-function dict of the module docstring.
-    """
+    """Adapter to :func:`jaxsusp.synthesis.design`: the one place that knows its API."""
     from jaxsusp import synthesis
 
     res = synthesis.design(float(eps), float(rho), **options)
-    K = getattr(res, "K", None)
-    gamma = getattr(res, "gamma", None)
-    status = str(getattr(res, "status", "") or "")
+    scope = res.as_dict()
     return {
-        # "feasible": the solver found a point (verified or not); "infeasible" only if it says so
-        "feasible": "infeasible" not in status.lower() or bool(res.verified),
-        "verified": bool(res.verified),
-        "gamma": float(gamma) if gamma is not None else math.nan,
-        "K": None if K is None else np.asarray(K, dtype=float).reshape(2, 6),
-        "reason": str(getattr(res, "reason", "") or ""),
-        "status": status,
+        "outcome": str(res.outcome.value),
+        "gamma": float(res.gamma) if res.gamma is not None else math.nan,
+        "K": None if res.K is None else np.asarray(res.K, dtype=float).reshape(2, 6),
+        "reason": str(res.reason or ""),
+        "status": str(res.status or ""),
+        "guaranteed_road_energy": scope.get("guaranteed_road_energy"),
+        "ellipsoid_in_ts_region": scope.get("ellipsoid_in_ts_region"),
     }
 
 
@@ -69,40 +164,27 @@ def solve_task(synth, eps: float, rho: float, options: dict) -> dict:
     return out
 
 
-@dataclass(frozen=True)
-class SimSetup:
-    """What the batched simulation needs: road names, their seed and speed, the horizon."""
-
-    roads: tuple[str, ...] = ("paper",)
-    road_seed: int = 0
-    speed: float = 20.0  #: vehicle speed of ISO roads [m/s]
-    duration: float = 5.0  #: [s]
-    dt: float = 1e-3  #: [s]
-    plant: dict = field(default_factory=dict)  #: plant parameter overrides
-    #: designs too stiff for the fixed-step path: ``flag`` (ranked last) or ``implicit``
-    #: (integrated by the simulator's implicit fallback: minutes per design)
-    stiff: str = "flag"
-
-    def road_stack(self):
-        """The roads as one stacked pytree (leading axis R = len(roads))."""
-        return stack_roads([make_road(r, seed=self.road_seed, speed=self.speed) for r in self.roads])
-
-
-def _record_from_solve(eps: float, rho: float, solved) -> dict:
-    """A record of one point from its solve result (a dict or a :class:`TaskFailure`)."""
-    rec = {"eps": float(eps), "rho": float(rho), "log10_rho": math.log10(rho), "status": "",
-           "reason": "", "gamma": math.nan, "solve_time": math.nan, "K": None}
+def _record_from_solve(point, solved) -> dict:
+    """A record of one point (ε, ρ_p, δ) from its solve result (a dict or a TaskFailure)."""
+    eps, rho, delta = (float(v) for v in point)
+    rec = {"eps": eps, "rho": rho, "log10_rho": math.log10(rho), "delta": delta, "status": "",
+           "reason": "", "gamma": math.nan, "solve_time": math.nan, "guaranteed_road_energy": math.nan,
+           "ellipsoid_in_ts_region": None, "K": None}
     if isinstance(solved, TaskFailure):
         rec.update(status=solved.kind, reason=solved.reason)
         return rec
     rec["gamma"] = float(solved.get("gamma", math.nan))
     rec["solve_time"] = float(solved.get("solve_time", math.nan))
+    g = solved.get("guaranteed_road_energy")
+    rec["guaranteed_road_energy"] = math.nan if g is None else float(g)
+    rec["ellipsoid_in_ts_region"] = solved.get("ellipsoid_in_ts_region")
     reason = solved.get("reason") or solved.get("status") or ""
     K = solved.get("K")
-    if not solved.get("feasible"):
+    outcome = solved.get("outcome")
+    if outcome == "infeasible":
         rec.update(status="infeasible", reason=reason or "LMIs infeasible")
-    elif not solved.get("verified"):
-        rec.update(status="unverified", reason=reason or "certificate failed the eigenvalue check")
+    elif outcome != "verified":
+        rec.update(status="unverified", reason=reason or "no certificate passed the independent check")
     elif K is None or np.shape(K) != (2, 6):
         rec.update(status="error", reason=f"synthesis returned gains of shape {np.shape(K)}")
     else:
@@ -110,105 +192,119 @@ def _record_from_solve(eps: float, rho: float, solved) -> dict:
     return rec
 
 
-def simulate_records(records: list[dict], setup: SimSetup) -> None:
-    """Simulate every ``ok`` record in ONE batched call and store metrics in place.
+def _constraint_values(m, j: int, sset, setup: EvalSetup, contact) -> tuple[np.ndarray, list[str]]:
+    """Per constraint: the worst value over scenarios as g ≤ 0 (pymoo), and which scenario."""
+    env = setup.envelope
+    rows, where = [], []
 
-    Metrics are means over the roads; ``rms_accel@ROAD`` per road.  A run invalid on any road
-    turns its record ``invalid`` with the flags' reason; its metrics stay NaN in its own row.
-    """
-    idx = [i for i, r in enumerate(records) if r["status"] == OK]
+    def worst(v, names=None):
+        v = np.asarray(v, float)
+        k = int(np.nanargmax(v)) if np.any(np.isfinite(v)) else 0
+        rows.append(float(v[k]) if np.isfinite(v[k]) else PENALTY)
+        where.append(sset.names[k])
+
+    if env.max_saturation is not None:
+        worst(m.saturation_fraction[:, j] - env.max_saturation)
+    if env.min_cert_validity is not None:
+        worst(m.cert_violation[:, j] - (1.0 - env.min_cert_validity))
+    if env.tyre_contact:
+        static = np.array([float(static_tyre_load(sc.params())) for sc in sset])
+        ratio = m.peak_tyre_load[:, j] / static - 1.0
+        # waived where passive itself lifts the wheel (-1: "met"), never -inf
+        worst(np.where(np.asarray(contact), ratio, -1.0))
+    if env.travel:
+        rattle = np.array([float(sc.params().rattle) for sc in sset])
+        worst(m.max_deflection[:, j] / rattle - 1.0)
+    if env.max_force is not None:
+        worst((m.max_force[:, j] - env.max_force) / env.max_force)
+    return np.array(rows), where
+
+
+def simulate_records(records: list[dict], setup: EvalSetup) -> None:
+    """Simulate every ``ok`` record on the scenario set in ONE batched call; store metrics,
+    constraint values ``g_<name>`` and the certificate-scope numbers in place."""
+    from jaxsusp.scenarios import simulate_scenarios
+
+    sset = setup.scenario_set()
+    names = setup.envelope.names()
     for r in records:
-        for name in RECORD_METRICS:
-            r.setdefault(name, math.nan)
-        for road in setup.roads:
-            r.setdefault(f"rms_accel@{road}", math.nan)
+        for k in MEAN_METRICS:
+            r.setdefault(k, math.nan)
+        for k in ("worst_saturation", "worst_cert_violation"):
+            r.setdefault(k, math.nan)
+        for n in names:
+            r.setdefault(f"g_{n.replace(' ', '_')}", math.nan)
+        for sc in sset.names:
+            r.setdefault(f"wk@{sc}", math.nan)
+    idx = [i for i, r in enumerate(records) if r["status"] == OK]
     if not idx:
         return
     K = np.stack([records[i]["K"] for i in idx])
-    m = simulate_batch(plant_params(setup.plant or None), K, setup.road_stack(), setup.duration,
-                       setup.dt, road_batched=True, stiff=setup.stiff)  # arrays (R, N)
-    flags = np.bitwise_or.reduce(np.asarray(m.flags), axis=0)
-    valid = np.asarray(m.valid).all(axis=0)
+    eps = np.array([records[i]["eps"] for i in idx])
+    m = simulate_scenarios(sset, K, eps=eps, dt=setup.dt, stiff=setup.stiff)  # (S, N)
+    m = type(m)(*(np.asarray(v) for v in m))
+    contact = passive_contact(setup.scenarios, setup.dt)
     for j, i in enumerate(idx):
         r = records[i]
-        for name in RECORD_METRICS:
-            r[name] = float(np.mean(np.asarray(getattr(m, name))[:, j]))
-        for k, road in enumerate(setup.roads):
-            r[f"rms_accel@{road}"] = float(np.asarray(m.rms_accel)[k, j])
-        if not valid[j]:
-            bad = [road for k, road in enumerate(setup.roads) if not m.valid[k, j]]
-            r.update(status="invalid", reason=f"{flag_reason(int(flags[j]))} (road {', '.join(bad)})")
+        for k in MEAN_METRICS:
+            r[k] = float(np.mean(getattr(m, k)[:, j]))
+        r["worst_saturation"] = float(np.max(m.saturation_fraction[:, j]))
+        r["worst_cert_violation"] = float(np.max(m.cert_violation[:, j]))
+        for s, sc in enumerate(sset.names):
+            r[f"wk@{sc}"] = float(m.wk_rms_accel[s, j])
+        g, where = _constraint_values(m, j, sset, setup, contact)
+        r["G"] = g
+        for n, v in zip(names, g):
+            r[f"g_{n.replace(' ', '_')}"] = float(v)
+        bad = [s for s in range(len(sset)) if not m.valid[s, j]]
+        if bad:
+            flags = int(np.bitwise_or.reduce(m.flags[bad, j]))
+            r.update(status="invalid", reason=f"{flag_reason(flags)} (scenario {', '.join(sset.names[s] for s in bad)})")
+            if not flags & ~FLAG_TYRE_LIFT:  # metrics are finite: the GA can still learn from G
+                r["finite"] = True
+        elif np.any(g > 0):
+            fails = [f"{n} on {w} ({v:+.3g})" for n, w, v in zip(names, where, g) if v > 0]
+            r.update(status="constrained", reason="; ".join(fails))
 
 
-def evaluate_points(points: np.ndarray, pool: SolvePool, setup: SimSetup, synth=synthesize,
+def evaluate_points(points: np.ndarray, pool: SolvePool, setup: EvalSetup, synth=synthesize,
                     options: dict | None = None, on_solved=None) -> list[dict]:
-    """Records of design points ``points`` ``(N, 2)`` = (ε, ρ_p), in order.
+    """Records of design points ``(N, 3)`` = (ε, ρ_p, δ) (or ``(N, 2)``: δ from ``options``).
 
     Solves fan out over ``pool``; then the ``ok`` designs are simulated in one batch.
-    ``on_solved(i)`` is called as each solve finishes (progress).
     """
-    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    points = np.asarray(points, dtype=float)
     opts = dict(options or {})
-    solved = pool.map(solve_task, [(synth, e, r, opts) for e, r in points], on_done=on_solved)
-    records = [_record_from_solve(e, r, s) for (e, r), s in zip(points, solved)]
+    if points.ndim == 2 and points.shape[1] == 2:
+        points = np.column_stack([points, np.full(len(points), float(opts.get("delta", math.nan)))])
+    points = points.reshape(-1, 3)
+    tasks = [(synth, e, r, {**opts, **({} if math.isnan(d) else {"delta": d})}) for e, r, d in points]
+    solved = pool.map(solve_task, tasks, on_done=on_solved)
+    records = [_record_from_solve(pt, s) for pt, s in zip(points, solved)]
     simulate_records(records, setup)
     return records
 
 
-#: Limits a ranked design must respect: name -> (record metric, unit).
-LIMITS = {"max_force": ("max_force", "N"), "max_saturation": ("saturation_fraction", ""),
-          "max_deflection": ("max_deflection", "m")}
+def objectives(records: list[dict], setup: EvalSetup) -> tuple[np.ndarray, np.ndarray]:
+    """pymoo arrays: F ``(N, 2)`` (the setup's objective pair), G ``(N, C)`` (g ≤ 0 feasible).
 
-
-def apply_limits(records: list[dict], limits: dict | None) -> None:
-    """Turn ``ok`` records that exceed a limit (e.g. ``{"max_force": 800}``) into
-    ``constrained``, reason stated; they are then ranked last like every unranked record."""
-    for name, bound in (limits or {}).items():
-        metric, unit = LIMITS[name]
-        for r in records:
-            if r["status"] == OK and r[metric] > bound:
-                r.update(status="constrained", reason=f"{metric} {r[metric]:.4g} {unit} > limit {bound:g} {unit}".replace("  ", " "))
-
-
-#: Objective value given to unranked records (pymoo needs finite numbers).
-PENALTY = 1e6
-
-
-def objectives(records: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-    """pymoo arrays: F ``(N, 2)`` = (RMS accel [m/s²], saturation fraction), G ``(N, 1)``.
-
-    ``ok`` records: G = 0.  Others: F = PENALTY, G = 1, so constraint domination ranks them
-    after every ``ok`` design.
+    Records with finite metrics keep their objectives and constraint values, so that the
+    constraint domination of NSGA-II ranks ``ok`` designs first and the others by how far they
+    miss; records without metrics get F = G = PENALTY.
     """
+    keys = OBJECTIVE_SETS[setup.objectives]
+    n_con = max(1, len(setup.envelope.names()))
     F = np.full((len(records), 2), PENALTY)
-    G = np.ones((len(records), 1))
+    G = np.full((len(records), n_con), PENALTY)
     for i, r in enumerate(records):
-        if r["status"] == OK:
-            F[i] = (r["rms_accel"], r["saturation_fraction"])
-            G[i] = 0.0
+        if r["status"] in (OK, "constrained") or r.get("finite"):
+            F[i] = [r[k] for k in keys]
+            if "G" in r and len(r["G"]):
+                G[i] = np.minimum(r["G"], PENALTY)
+            else:
+                G[i] = 0.0
+            if r["status"] != OK:  # invalid physics is never feasible, whatever G says
+                G[i] = np.maximum(G[i], 1e-9)
+    F = np.where(np.isfinite(F), F, PENALTY)
+    G = np.where(np.isfinite(G), G, PENALTY)
     return F, G
-
-
-def baseline_metrics(setup: SimSetup, presets=("paper24",)) -> dict[str, dict]:
-    """Passive, skyhook and published-gain metrics on the road set (means over roads).
-
-    Passive and skyhook have no saturation: their ``saturation_fraction`` is NaN.
-    """
-    from jaxsusp.controllers import load_gains, make_controller
-    from jaxsusp.roads import make_road
-    from jaxsusp.simulate import simulate
-
-    p = plant_params(setup.plant or None)
-    out: dict[str, dict] = {}
-    for name in ("passive", "skyhook"):
-        ms = [simulate(p, make_controller(name), make_road(r, seed=setup.road_seed, speed=setup.speed),
-                       setup.duration, setup.dt)[0] for r in setup.roads]
-        out[name] = {k: float(np.mean([float(getattr(m, k)) for m in ms])) for k in ("rms_accel", "max_force")}
-        out[name]["saturation_fraction"] = math.nan
-    if presets:
-        K = np.stack([load_gains(n) for n in presets])
-        m = simulate_batch(p, K, setup.road_stack(), setup.duration, setup.dt, road_batched=True)
-        for j, name in enumerate(presets):
-            out[name] = {k: float(np.mean(np.asarray(getattr(m, k))[:, j]))
-                         for k in ("rms_accel", "saturation_fraction", "max_force")}
-    return out

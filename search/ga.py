@@ -1,11 +1,13 @@
-"""NSGA-II over the a-priori design scalars (ε, ρ_p), driven through pymoo's ask/tell interface.
+"""NSGA-II over the design scalars (ε, log10 ρ_p, δ), driven through pymoo's ask/tell interface.
 
-Genes: ε ∈ :data:`EPS_BOUNDS` (inside (0, 1)) and log10 ρ_p ∈ :data:`LOG_RHO_BOUNDS` = [−8, 2]:
-wide enough to hold feasible designs (the paper's ρ_p ≈ 1e-5…4e-5) and infeasible ones (the
-paper reports ρ_p = 1e8 infeasible; γ* rises towards ρ_p ~ 0.1).  Objectives, both minimised:
-RMS sprung acceleration [m/s²] and saturation fraction, means over the road set.  Designs that
-are not synthesised, not certified or not validly simulated get constraint violation 1, so
-NSGA-II's constraint domination ranks them after every ranked design; their reason is kept.
+Genes: ε ∈ :data:`EPS_BOUNDS` (inside (0, 1)), log10 ρ_p ∈ :data:`LOG_RHO_BOUNDS` and the
+stage-2 γ budget δ ∈ :data:`DELTA_BOUNDS` (γ ≤ (1 + δ)·γ*).  Objectives, both minimised, are a
+pair of :data:`search.evaluate.OBJECTIVE_SETS`: by default comfort (mean ISO 2631-1 W_k RMS
+over the training scenarios) against road holding (mean RMS dynamic tyre load over the static
+load); ``objectives="mission"`` ranks by RMS acceleration and saturation instead.  The
+operating envelope's constraints (saturation, certificate validity, tyre contact, travel:
+each on every scenario) go to pymoo as inequality constraints, so NSGA-II's constraint
+domination ranks designs that miss them after every one that meets them.
 
 We own the loop (ask → evaluate the whole generation → tell → checkpoint), so that one
 generation is one batched simulation, and the checkpoint — the pickled algorithm with its
@@ -28,15 +30,16 @@ from pymoo.problems.static import StaticProblem
 from pymoo.util.nds.non_dominated_sorting import NonDominatedSorting
 
 from jaxsusp.errors import InputError
-from jaxsusp.roads import make_road
 
 from .checkpoint import load_checkpoint, records_table, save_checkpoint, write_csv
-from .evaluate import LIMITS, OK, SimSetup, apply_limits, evaluate_points, objectives, synthesize
+from .evaluate import (OBJECTIVE_SETS, OK, Envelope, EvalSetup, check_synth_options, evaluate_points,
+                       objectives, synthesize)
 from .executors import DEFAULT_TIME_LIMIT, SolvePool
 
 EPS_BOUNDS = (0.01, 0.99)  #: default ε range of the GA
 LOG_RHO_BOUNDS = (-8.0, 2.0)  #: default log10 ρ_p range of the GA
-DEFAULT_POPULATION = 24  #: with 15 generations: ~4 min on a 2-core machine (measured)
+DELTA_BOUNDS = (0.02, 1.0)  #: default stage-2 γ budget range of the GA
+DEFAULT_POPULATION = 24
 DEFAULT_GENERATIONS = 15
 
 
@@ -49,74 +52,85 @@ class SearchConfig:
     seed: int = 0
     eps_bounds: tuple[float, float] = EPS_BOUNDS
     log_rho_bounds: tuple[float, float] = LOG_RHO_BOUNDS
-    roads: tuple[str, ...] = ("paper",)
-    road_seed: int = 0
-    speed: float = 20.0  #: vehicle speed of ISO roads [m/s]
-    duration: float = 5.0  #: simulated horizon [s]
+    delta_bounds: tuple[float, float] = DELTA_BOUNDS
+    scenarios: str = "train"  #: training scenario set (preset name or file)
+    validation: str | None = "validation"  #: held-out set the non-dominated designs are re-run on
+    objectives: str = "comfort"  #: comfort | mission
+    envelope: Envelope = field(default_factory=Envelope)
     dt: float = 1e-3  #: metric sample interval [s]
     stiff: str = "flag"  #: too-stiff designs: ``flag`` (ranked last) or ``implicit`` (slow)
     synth_options: dict = field(default_factory=dict)  #: keyword arguments of the synthesis
-    limits: dict = field(default_factory=dict)  #: e.g. {"max_force": 800.0}: see evaluate.LIMITS
     time_limit: float = DEFAULT_TIME_LIMIT  #: per solve [s]
 
-    def validate(self) -> "SearchConfig":
+    def check(self) -> "SearchConfig":
         """Raise :class:`InputError` with one clear message for bad input; return self."""
         for name in ("generations", "population"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise InputError(f"{name} must be a positive integer, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise InputError(f"seed must be an integer >= 0, got {self.seed!r}")
         lo, hi = self.eps_bounds
         if not (0.0 < lo < hi < 1.0):
             raise InputError(f"eps range must satisfy 0 < low < high < 1, got [{lo}, {hi}]")
-        lo, hi = self.log_rho_bounds
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise InputError(f"log10 rho range must be finite with low < high, got [{lo}, {hi}]")
-        if not self.roads:
-            raise InputError("at least one road is needed")
-        for r in self.roads:
-            make_road(r, seed=self.road_seed, speed=self.speed)  # raises InputError if unknown
-        if not (self.duration > 0 and 0 < self.dt <= self.duration):
-            raise InputError(f"need duration > 0 and 0 < dt <= duration, got {self.duration}, {self.dt}")
-        for name, v in self.limits.items():
-            if name not in LIMITS:
-                raise InputError(f"unknown limit {name!r}: use {', '.join(LIMITS)}")
-            if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
-                raise InputError(f"limit {name} must be a finite number >= 0, got {v!r}")
+        for name, (lo, hi) in (("log10 rho", self.log_rho_bounds), ("delta", self.delta_bounds)):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise InputError(f"{name} range must be finite with low < high, got [{lo}, {hi}]")
+        if self.delta_bounds[0] < 0:
+            raise InputError(f"delta range must be >= 0, got {list(self.delta_bounds)}")
+        if self.objectives not in OBJECTIVE_SETS:
+            raise InputError(f"unknown objectives {self.objectives!r}: use {', '.join(OBJECTIVE_SETS)}")
+        self.setup().scenario_set()  # raises InputError for an unknown or malformed set
+        if self.validation:
+            self.validation_setup().scenario_set()
         if self.stiff not in ("flag", "implicit"):
             raise InputError(f"stiff must be flag or implicit, got {self.stiff!r}")
-        if not self.time_limit > 0:
-            raise InputError(f"time limit must be > 0 s, got {self.time_limit}")
-        self.roads = tuple(self.roads)
+        if not (math.isfinite(self.time_limit) and self.time_limit > 0):
+            raise InputError(f"time limit must be a finite number > 0 s, got {self.time_limit}")
+        self.synth_options = check_synth_options(self.synth_options)
         return self
 
-    def sim_setup(self) -> SimSetup:
-        return SimSetup(self.roads, self.road_seed, self.speed, self.duration, self.dt, stiff=self.stiff)
+    def setup(self) -> EvalSetup:
+        return EvalSetup(self.scenarios, self.objectives, self.envelope, self.dt, self.stiff)
+
+    def validation_setup(self) -> EvalSetup:
+        return EvalSetup(self.validation, self.objectives, self.envelope, self.dt, "implicit")
+
+    @staticmethod
+    def from_dict(d: dict) -> "SearchConfig":
+        """Inverse of ``asdict`` (tuples and the envelope restored)."""
+        d = dict(d)
+        for k in ("eps_bounds", "log_rho_bounds", "delta_bounds"):
+            d[k] = tuple(d[k])
+        d["envelope"] = Envelope(**d["envelope"])
+        return SearchConfig(**d)
 
 
 def make_algorithm(cfg: SearchConfig) -> NSGA2:
-    """A seeded NSGA-II, set up on the (ε, log10 ρ_p) box, with no termination of its own."""
-    xl = np.array([cfg.eps_bounds[0], cfg.log_rho_bounds[0]])
-    xu = np.array([cfg.eps_bounds[1], cfg.log_rho_bounds[1]])
-    problem = Problem(n_var=2, n_obj=2, n_ieq_constr=1, xl=xl, xu=xu)
+    """A seeded NSGA-II on the (ε, log10 ρ_p, δ) box, with no termination of its own."""
+    xl = np.array([cfg.eps_bounds[0], cfg.log_rho_bounds[0], cfg.delta_bounds[0]])
+    xu = np.array([cfg.eps_bounds[1], cfg.log_rho_bounds[1], cfg.delta_bounds[1]])
+    n_con = max(1, len(cfg.envelope.names()))
+    problem = Problem(n_var=3, n_obj=2, n_ieq_constr=n_con, xl=xl, xu=xu)
     algo = NSGA2(pop_size=cfg.population, eliminate_duplicates=True)
     algo.setup(problem, seed=cfg.seed, termination=NoTermination())
     return algo
 
 
 def decode(X: np.ndarray) -> np.ndarray:
-    """Genes ``(N, 2)`` = (ε, log10 ρ_p) → design points ``(N, 2)`` = (ε, ρ_p)."""
+    """Genes ``(N, 3)`` = (ε, log10 ρ_p, δ) → design points ``(N, 3)`` = (ε, ρ_p, δ)."""
     X = np.asarray(X, dtype=float)
-    return np.column_stack([X[:, 0], 10.0 ** X[:, 1]])
+    return np.column_stack([X[:, 0], 10.0 ** X[:, 1], X[:, 2]])
 
 
-def rank_records(records: list[dict]) -> list[dict]:
+def rank_records(records: list[dict], objectives: str = "comfort") -> list[dict]:
     """Set ``rank`` on every record: the non-dominated front index (0 = Pareto) of ``ok``
-    records over (rms_accel, saturation_fraction); every other record gets the worst rank + 1.
-    Returns ``records``."""
+    records over the objective pair; every other record gets the worst rank + 1."""
+    keys = OBJECTIVE_SETS[objectives]
     ok = [i for i, r in enumerate(records) if r["status"] == OK]
     last = 0
     if ok:
-        F = np.array([[records[i]["rms_accel"], records[i]["saturation_fraction"]] for i in ok])
+        F = np.array([[records[i][k] for k in keys] for i in ok])
         fronts = NonDominatedSorting().do(F)
         for k, front in enumerate(fronts):
             for j in front:
@@ -128,12 +142,13 @@ def rank_records(records: list[dict]) -> list[dict]:
     return records
 
 
-def pareto_set(records: list[dict]) -> list[dict]:
-    """Rank-0 records, one per (ε, ρ_p), sorted by RMS acceleration then saturation."""
+def pareto_set(records: list[dict], objectives: str = "comfort") -> list[dict]:
+    """Rank-0 records, one per design point, sorted by the first objective then the second."""
+    a, b = OBJECTIVE_SETS[objectives]
     seen, out = set(), []
     for r in sorted((r for r in records if r["status"] == OK and r.get("rank") == 0),
-                    key=lambda r: (r["rms_accel"], r["saturation_fraction"], r["eps"], r["rho"])):
-        key = (r["eps"], r["rho"])
+                    key=lambda r: (r[a], r[b], r["eps"], r["rho"], r["delta"])):
+        key = (r["eps"], r["rho"], r["delta"])
         if key not in seen:
             seen.add(key)
             out.append(r)
@@ -142,7 +157,7 @@ def pareto_set(records: list[dict]) -> list[dict]:
 
 @dataclass
 class SearchResult:
-    """The outcome: every record (with ``gen``, ``index``, ``rank``), the Pareto set, the best."""
+    """The outcome: every record (with ``gen``, ``index``, ``rank``) and the Pareto set."""
 
     config: SearchConfig
     records: list[dict]
@@ -151,13 +166,7 @@ class SearchResult:
 
     @property
     def pareto(self) -> list[dict]:
-        return pareto_set(self.records)
-
-    @property
-    def best(self) -> dict | None:
-        """The Pareto design of lowest RMS acceleration (None if nothing was ranked)."""
-        p = self.pareto
-        return p[0] if p else None
+        return pareto_set(self.records, self.config.objectives)
 
 
 def _state(cfg, algo, records, gen) -> dict:
@@ -166,14 +175,15 @@ def _state(cfg, algo, records, gen) -> dict:
 
 def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: SolvePool | None = None,
                synth=synthesize, resume: bool = False, progress=None, stop_after: int | None = None,
-               executor: str = "local", scheduler: str | None = None, workers: int | None = None) -> SearchResult:
+               executor: str = "local", scheduler: str | None = None, workers: int | None = None,
+               on_solved=None) -> SearchResult:
     """Run (or, with ``resume``, continue) a search; checkpoint each generation in ``out_dir``.
 
     ``pool``: a started :class:`SolvePool` (else one is made from ``executor``, ``scheduler``,
     ``workers``).  ``synth``: the synthesis function (see :mod:`search.evaluate`).  On resume
     the saved configuration is used, except ``generations``, taken from ``cfg`` when larger.
-    ``progress(gen, records)`` is called after each generation; ``stop_after`` ends the run
-    after that many generations in this call (an interruption, for tests).
+    ``progress(gen, records)`` is called after each generation, ``on_solved()`` after each
+    solve; ``stop_after`` ends the run after that many generations in this call (tests).
     """
     t0 = time.perf_counter()
     if resume:
@@ -182,11 +192,10 @@ def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: Solve
         state = load_checkpoint(out_dir)
         saved = dict(state["config"])
         saved["generations"] = max(int(saved["generations"]), int(cfg.generations))
-        saved["eps_bounds"], saved["log_rho_bounds"] = tuple(saved["eps_bounds"]), tuple(saved["log_rho_bounds"])
-        cfg = SearchConfig(**{**saved, "roads": tuple(saved["roads"])}).validate()
+        cfg = SearchConfig.from_dict(saved).check()
         algo, records, gen = state["algorithm"], list(state["records"]), int(state["generation"])
     else:
-        cfg.validate()
+        cfg.check()
         algo, records, gen = make_algorithm(cfg), [], 0
     own = pool is None
     if own and gen < cfg.generations:
@@ -194,11 +203,11 @@ def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: Solve
     try:
         done_here = 0
         while gen < cfg.generations and (stop_after is None or done_here < stop_after):
-            recs = _generation(algo, pool, cfg, synth, gen)
+            recs = _generation(algo, pool, cfg, synth, gen, on_solved)
             records += recs
             gen += 1
             done_here += 1
-            rank_records(records)
+            rank_records(records, cfg.objectives)
             if out_dir is not None:
                 save_checkpoint(out_dir, _state(cfg, algo, records, gen))
                 write_csv(Path(out_dir) / "designs.csv", *records_table(records))
@@ -207,19 +216,20 @@ def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: Solve
     finally:
         if own and pool is not None:
             pool.close()
-    rank_records(records)
+    rank_records(records, cfg.objectives)
     return SearchResult(cfg, records, gen, time.perf_counter() - t0)
 
 
-def _generation(algo: NSGA2, pool: SolvePool, cfg: SearchConfig, synth, gen: int) -> list[dict]:
+def _generation(algo: NSGA2, pool: SolvePool, cfg: SearchConfig, synth, gen: int, on_solved=None) -> list[dict]:
     """Ask for a generation, evaluate it (solves fanned out, one batched simulation), tell."""
     pop = algo.ask()
-    X = pop.get("X")
-    recs = evaluate_points(decode(X), pool, cfg.sim_setup(), synth, cfg.synth_options)
-    apply_limits(recs, cfg.limits)
-    F, G = objectives(recs)
+    setup = cfg.setup()
+    recs = evaluate_points(decode(pop.get("X")), pool, setup, synth, cfg.synth_options, on_solved)
+    F, G = objectives(recs, setup)
     Evaluator().eval(StaticProblem(algo.problem, F=F, G=G), pop)
     algo.tell(infills=pop)
     for i, r in enumerate(recs):
         r["gen"], r["index"] = gen, i
+        r.pop("G", None)
+        r.pop("finite", None)
     return recs

@@ -19,13 +19,14 @@ from jaxsusp.controllers import PRESETS
 from jaxsusp.errors import InputError
 
 from .checkpoint import records_table, write_csv
-from .evaluate import OK, SimSetup, evaluate_points, synthesize
+from .evaluate import OK, EvalSetup, evaluate_points, synthesize
 from .executors import SolvePool
 
 GRID_EPS = (0.02, 0.98)  #: default ε range of the grid (cell centres)
 GRID_LOG_RHO = (-8.0, 2.0)  #: default log10 ρ_p range of the grid (cell centres)
-STATUS_CODES = {"ok": 0, "invalid": 1, "unverified": 2, "infeasible": 3, "error": 4, "timeout": 4, "crash": 4}
-STATUS_LABELS = ("ranked", "sim. invalid", "unverified", "infeasible", "solve failed")
+STATUS_CODES = {"ok": 0, "constrained": 1, "invalid": 2, "unverified": 3, "infeasible": 4, "error": 5, "timeout": 5,
+                "crash": 5}
+STATUS_LABELS = ("meets envelope", "misses envelope", "sim. invalid", "unverified", "infeasible", "solve failed")
 
 
 def grid_axes(n_eps: int = 40, n_rho: int = 40, eps_range=GRID_EPS, log_rho_range=GRID_LOG_RHO):
@@ -48,22 +49,24 @@ def grid_points(eps: np.ndarray, log_rho: np.ndarray) -> np.ndarray:
     return np.column_stack([E.ravel(), 10.0 ** L.ravel()])
 
 
-def run_grid(eps, log_rho, pool: SolvePool, setup: SimSetup, out_csv: str | Path | None = None,
-             synth=synthesize, options: dict | None = None, chunk: int = 200, on_chunk=None) -> list[dict]:
+def run_grid(eps, log_rho, pool: SolvePool, setup: EvalSetup, out_csv: str | Path | None = None,
+             synth=synthesize, options: dict | None = None, chunk: int = 200, on_solved=None) -> list[dict]:
     """Records of every grid point, in :func:`grid_points` order; ``grid.csv`` after each chunk."""
     pts = grid_points(eps, log_rho)
     records: list[dict] = []
     for start in range(0, len(pts), chunk):
-        records += evaluate_points(pts[start:start + chunk], pool, setup, synth, options)
+        recs = evaluate_points(pts[start:start + chunk], pool, setup, synth, options, on_solved)
+        for r in recs:  # the GA's constraint vector; the g_<name> columns carry its values
+            r.pop("G", None)
+            r.pop("finite", None)
+        records += recs
         if out_csv is not None:
             write_csv(out_csv, *records_table(records))
-        if on_chunk:
-            on_chunk(len(records), len(pts))
     return records
 
 
 def _field(records, name, shape) -> np.ndarray:
-    v = np.array([r[name] if r["status"] == OK else np.nan for r in records], dtype=float)
+    v = np.array([r[name] if r["status"] in (OK, "constrained") else np.nan for r in records], dtype=float)
     return v.reshape(shape)
 
 
@@ -95,14 +98,14 @@ def plot_grid(records: list[dict], eps, log_rho, path: str | Path, pareto=None, 
     shape = (len(eps), len(log_rho))
     xe, ye = _edges(np.asarray(eps)), 10.0 ** _edges(np.asarray(log_rho))
     fig, axes = plt.subplots(2, 3, figsize=(15, 8.5), constrained_layout=True)
-    status = np.array([STATUS_CODES.get(r["status"], 4) for r in records], float).reshape(shape)
-    cmap = ListedColormap(["#2ca02c", "#ff7f0e", "#bcbd22", "#7f7f7f", "#d62728"])
+    status = np.array([STATUS_CODES.get(r["status"], 5) for r in records], float).reshape(shape)
+    cmap = ListedColormap(["#2ca02c", "#1f77b4", "#ff7f0e", "#bcbd22", "#7f7f7f", "#d62728"])
     ax = axes.flat[0]
-    m = ax.pcolormesh(xe, ye, status.T, cmap=cmap, norm=BoundaryNorm(np.arange(-0.5, 5.5), 5))
-    cb = fig.colorbar(m, ax=ax, ticks=range(5))
+    m = ax.pcolormesh(xe, ye, status.T, cmap=cmap, norm=BoundaryNorm(np.arange(-0.5, 6.5), 6))
+    cb = fig.colorbar(m, ax=ax, ticks=range(6))
     cb.ax.set_yticklabels(STATUS_LABELS, fontsize=7)
     ax.set_title("feasibility")
-    panels = (("gamma", "γ (certified L2 gain)"), ("rms_accel", "RMS sprung accel. [m/s²]"),
+    panels = (("gamma", "γ (certified L2 gain)"), ("wk_rms_accel", "W_k RMS accel. [m/s²], mean"),
               ("saturation_fraction", "saturation fraction"), ("max_force", "max |F_a| [N]"))
     for ax, (name, label) in zip(axes.flat[1:], panels):
         ax.set_facecolor("0.85")
@@ -110,7 +113,7 @@ def plot_grid(records: list[dict], eps, log_rho, path: str | Path, pareto=None, 
                                                   fill=False, hatch="xx", color="0.6", lw=0, zorder=0))
         m = ax.pcolormesh(xe, ye, _field(records, name, shape).T, cmap="viridis", zorder=1)
         fig.colorbar(m, ax=ax)
-        ax.set_title(label + "  (hatched: no ranked design)")
+        ax.set_title(label + "  (hatched: no valid design)")
     for ax in axes.flat[:5]:
         ax.set_yscale("log")
         ax.set_xlabel("ε")
@@ -120,11 +123,9 @@ def plot_grid(records: list[dict], eps, log_rho, path: str | Path, pareto=None, 
     axes.flat[5].text(0.0, 0.5, _summary(records), family="monospace", fontsize=9, va="center")
     if title:
         fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from jaxsusp.io import save_figure
+
+    return save_figure(fig, path)
 
 
 def _summary(records) -> str:
@@ -132,36 +133,6 @@ def _summary(records) -> str:
     for r in records:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
     return "cells by status\n" + "\n".join(f"  {k:<11} {v:5d}" for k, v in sorted(counts.items()))
-
-
-def plot_pareto(records: list[dict], pareto: list[dict], baselines: dict, path: str | Path) -> Path:
-    """RMS acceleration vs saturation of every ranked design, the Pareto set and baselines."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ok = [r for r in records if r["status"] == OK]
-    fig, ax = plt.subplots(figsize=(7, 5), constrained_layout=True)
-    ax.scatter([r["rms_accel"] for r in ok], [r["saturation_fraction"] for r in ok], s=12, c="0.6",
-               label=f"ranked designs ({len(ok)})")
-    ax.plot([r["rms_accel"] for r in pareto], [r["saturation_fraction"] for r in pareto], "mo-",
-            label=f"Pareto set ({len(pareto)})")
-    for name, m in baselines.items():
-        if m.get("saturation_fraction") is None or not math.isfinite(m["saturation_fraction"]):
-            ax.axvline(m["rms_accel"], ls="--", lw=1, color="k")
-            ax.annotate(name, (m["rms_accel"], 0), rotation=90, fontsize=8, va="bottom")
-        else:
-            ax.plot(m["rms_accel"], m["saturation_fraction"], "k*", ms=10)
-            ax.annotate(name, (m["rms_accel"], m["saturation_fraction"]), xytext=(4, 4),
-                        textcoords="offset points", fontsize=8)
-    ax.set_xlabel("RMS sprung acceleration [m/s²] (mean over roads)")
-    ax.set_ylabel("saturation fraction")
-    ax.legend(fontsize=8)
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 def read_pareto_csv(path: str | Path) -> list[dict]:

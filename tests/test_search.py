@@ -15,25 +15,30 @@ import pytest
 
 from jaxsusp.controllers import load_gains
 from jaxsusp.errors import InputError
-from search.evaluate import SimSetup, evaluate_points
+from search.evaluate import EvalSetup, Envelope, evaluate_points
 from search.executors import SolvePool
 from search.ga import SearchConfig, pareto_set, run_search
 
 K24 = load_gains("paper24")
-SETUP = SimSetup(duration=0.5)
+#: A small scenario set on short horizons: two roads, two masses (written at import, so that
+#: module-level configurations can name it).
+SCENARIOS = os.path.join(os.path.dirname(__file__), "data", "short_scenarios.json")
+#: Loose saturation and validity limits, so that the fake designs are ranked.
+LOOSE = Envelope(max_saturation=0.5, min_cert_validity=0.5)
+SETUP = EvalSetup(SCENARIOS, envelope=LOOSE)
 
 
 def _ok(eps, rho, scale):
-    return {"feasible": True, "verified": True, "gamma": 11.6 + eps, "K": K24 * scale, "reason": "",
-            "status": "optimal"}
+    return {"outcome": "verified", "gamma": 11.6 + eps, "K": K24 * scale, "reason": "",
+            "status": "verified", "guaranteed_road_energy": rho / (11.6 + eps) ** 2}
 
 
 def fake_synth(eps, rho, **options):
     """Infeasible for ρ_p > 1; otherwise paper24 scaled (one substep group, cheap to compile)."""
     if rho > 1.0:
-        return {"feasible": False, "verified": False, "gamma": math.nan, "K": None,
+        return {"outcome": "infeasible", "gamma": math.nan, "K": None,
                 "reason": "fake: LMIs infeasible for rho > 1", "status": "infeasible"}
-    return _ok(eps, rho, 0.8 + 0.4 * eps + 0.002 * (math.log10(rho) + 8))
+    return _ok(eps, rho, 0.8 + 0.4 * eps + 0.002 * (math.log10(rho) + 8) + 0.1 * options.get("delta", 0.0))
 
 
 def nasty_synth(eps, rho, **options):
@@ -50,8 +55,8 @@ def nasty_synth(eps, rho, **options):
 
 
 def _key(records):
-    return [(r["gen"], r["index"], r["eps"], r["rho"], r["status"], r["rank"],
-             None if math.isnan(r["rms_accel"]) else round(r["rms_accel"], 12)) for r in records]
+    return [(r["gen"], r["index"], r["eps"], r["rho"], r["delta"], r["status"], r["rank"],
+             None if math.isnan(r["wk_rms_accel"]) else round(r["wk_rms_accel"], 12)) for r in records]
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +65,7 @@ def pool():
         yield p
 
 
-CFG = dict(generations=3, population=6, duration=0.5, seed=7)
+CFG = dict(generations=3, population=6, scenarios=SCENARIOS, validation=SCENARIOS, envelope=LOOSE, seed=7)
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +88,7 @@ def test_resume_equals_uninterrupted(pool, uninterrupted, tmp_path):
     full, full_dir = uninterrupted
     assert resumed.generations_done == 3
     assert _key(resumed.records) == _key(full.records)
-    assert [(r["eps"], r["rho"]) for r in resumed.pareto] == [(r["eps"], r["rho"]) for r in full.pareto]
+    assert [(r["eps"], r["rho"], r["delta"]) for r in resumed.pareto] == [(r["eps"], r["rho"], r["delta"]) for r in full.pareto]
     assert (tmp_path / "designs.csv").read_text().count("\n") == len(full.records) + 1
     assert not [p for p in os.listdir(tmp_path) if p.startswith(".")]  # no temporary left
 
@@ -95,25 +100,32 @@ def test_infeasible_ranked_last_with_reason(uninterrupted):
     assert bad and ok, "the default log10 rho range must hold both regions"
     assert all(r["rho"] > 1 and r["status"] == "infeasible" and "rho > 1" in r["reason"] for r in bad)
     assert min(r["rank"] for r in bad) > max(r["rank"] for r in ok)
-    best = uninterrupted[0].best
-    assert best["status"] == "ok" and best["rank"] == 0
-    assert best["rms_accel"] == min(r["rms_accel"] for r in ok)
-    assert all(r["status"] == "ok" for r in pareto_set(recs))
+    front = pareto_set(recs)
+    assert front and all(r["status"] == "ok" and r["rank"] == 0 for r in front)
+    assert front[0]["wk_rms_accel"] == min(r["wk_rms_accel"] for r in ok)
+    # no ranked design dominates a front member in (W_k, tyre ratio)
+    for f in front:
+        assert not any(r["wk_rms_accel"] < f["wk_rms_accel"] and r["rms_tyre_ratio"] < f["rms_tyre_ratio"] for r in ok)
+    # every record carries both rankings' metrics and the certificate's scope
+    for r in ok:
+        assert all(np.isfinite(r[k]) for k in ("wk_rms_accel", "rms_tyre_ratio", "rms_accel", "saturation_fraction",
+                                               "guaranteed_road_energy"))
 
 
 def test_crash_hang_error_and_nan_stay_in_their_rows(pool):
-    pts = np.array([[0.5, 1e-5], [0.1, 1e-5], [0.25, 1e-5], [0.35, 1e-5], [0.95, 1e-5], [0.7, 1e-5]])
+    pts = np.array([[0.5, 1e-5, 0.1], [0.1, 1e-5, 0.1], [0.25, 1e-5, 0.1], [0.35, 1e-5, 0.1], [0.95, 1e-5, 0.1],
+                    [0.7, 1e-5, 0.1]])
     with SolvePool("local", workers=2, time_limit=3) as p:
         recs = evaluate_points(pts, p, SETUP, nasty_synth)
     status = [r["status"] for r in recs]
     assert status == ["ok", "crash", "timeout", "error", "invalid", "ok"]
     assert "died" in recs[1]["reason"] and "time limit" in recs[2]["reason"]
     assert "fake solver bug" in recs[3]["reason"] and "unstable" in recs[4]["reason"]
-    assert math.isnan(recs[4]["rms_accel"])
+    assert math.isnan(recs[4]["wk_rms_accel"])
     # the healthy rows equal their own simulation alone
     alone = evaluate_points(pts[[0, 5]], pool, SETUP, nasty_synth)
-    assert [recs[0]["rms_accel"], recs[5]["rms_accel"]] == pytest.approx(
-        [a["rms_accel"] for a in alone], rel=1e-12)
+    assert [recs[0]["wk_rms_accel"], recs[5]["wk_rms_accel"]] == pytest.approx(
+        [a["wk_rms_accel"] for a in alone], rel=1e-12)
 
 
 def test_dask_gives_the_local_ranking(uninterrupted):
@@ -130,12 +142,18 @@ def test_dask_gives_the_local_ranking(uninterrupted):
     ({"population": 0}, "population must be a positive integer"),
     ({"eps_bounds": (0.0, 0.5)}, "eps range"),
     ({"eps_bounds": (0.2, 1.2)}, "eps range"),
-    ({"roads": ("moon",)}, "unknown road"),
+    ({"scenarios": "moon"}, "unknown scenario set"),
     ({"generations": -1}, "generations"),
+    ({"seed": -1}, "seed"),
+    ({"delta_bounds": (0.5, 0.1)}, "delta range"),
+    ({"objectives": "speed"}, "unknown objectives"),
+    ({"synth_options": {"foo": "1"}}, "unknown synthesis option"),
+    ({"synth_options": {"criterion": "nope"}}, "criterion"),
+    ({"time_limit": math.inf}, "time limit"),
 ])
 def test_bad_config_is_input_error(kw, msg):
     with pytest.raises(InputError, match=msg):
-        SearchConfig(**kw).validate()
+        SearchConfig(**kw).check()
 
 
 def test_cli_input_errors(tmp_path, capsys):
@@ -144,23 +162,35 @@ def test_cli_input_errors(tmp_path, capsys):
     assert main(["search", "--resume", str(tmp_path)]) == 2
     assert "no checkpoint.pkl" in capsys.readouterr().err
     assert main(["search", "--population", "0"]) == 2
-    assert main(["search", "--road", "moon"]) == 2
+    assert main(["search", "--scenarios", "moon"]) == 2
     assert main(["search", "--eps-range", "0.5", "1.5"]) == 2
     assert main(["grid", "--n-eps", "0"]) == 2
+    assert main(["search", "--seed", "-1"]) == 2
+    assert main(["search", "--synth", "foo=1"]) == 2
+    assert main(["search", "--duration", "inf"]) == 2  # no such option any more: one line too
+    f = tmp_path / "a_file"
+    f.write_text("keep")
+    assert main(["search", "--out", str(f)]) == 2 and f.read_text() == "keep"
     err = capsys.readouterr().err
-    assert "Traceback" not in err and err.count("\n") == 4
+    assert "Traceback" not in err and err.count("\n") == 8
 
 
-def test_limits_turn_designs_constrained():
-    from search.evaluate import apply_limits
+def test_envelope_turns_designs_constrained_with_scenario_named():
+    """A force limit of 50 N: paper24-like gains miss the envelope; the record says which
+    constraint on which scenario, keeps its metrics (the worst force over the scenarios), and
+    is not ranked; without the limit the same design is ranked."""
+    env = dict(max_saturation=None, min_cert_validity=None, tyre_contact=False, travel=False)
+    strict = EvalSetup(SCENARIOS, envelope=Envelope(max_force=50.0, **env))
+    with SolvePool("local", workers=1, time_limit=60) as p:
+        r = evaluate_points(np.array([[0.5, 1e-5, 0.1]]), p, strict, fake_synth)[0]
+        free = evaluate_points(np.array([[0.5, 1e-5, 0.1]]), p, EvalSetup(SCENARIOS, envelope=Envelope(**env)),
+                               fake_synth)[0]
+    assert r["status"] == "constrained" and "force on" in r["reason"] and free["status"] == "ok"
+    from jaxsusp.scenarios import load_scenarios, simulate_scenarios
 
-    recs = [{"status": "ok", "max_force": 900.0}, {"status": "ok", "max_force": 700.0},
-            {"status": "infeasible", "max_force": math.nan}]
-    apply_limits(recs, {"max_force": 800.0})
-    assert [r["status"] for r in recs] == ["constrained", "ok", "infeasible"]
-    assert "max_force 900 N > limit 800 N" in recs[0]["reason"]
-    with pytest.raises(InputError, match="unknown limit"):
-        SearchConfig(limits={"max_speed": 1.0}).validate()
+    m = simulate_scenarios(load_scenarios(SCENARIOS), r["K"][None], eps=0.5)
+    assert r["g_force"] == pytest.approx((m.max_force[:, 0].max() - 50.0) / 50.0, rel=1e-12)
+    assert r["g_force"] > 0
 
 
 def test_cli_search_end_to_end_with_the_real_synthesis(tmp_path, capsys):
@@ -170,12 +200,13 @@ def test_cli_search_end_to_end_with_the_real_synthesis(tmp_path, capsys):
     from jaxsusp.cli import main
 
     out = tmp_path / "run"
-    argv = ["search", "--generations", "1", "--population", "4", "--duration", "0.5",
-            "--workers", "2", "--out", str(out), "--json"]
+    argv = ["search", "--generations", "1", "--population", "4", "--scenarios", SCENARIOS,
+            "--validation", SCENARIOS, "--workers", "2", "--out", str(out), "--json"]
     assert main(argv) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["evaluations"] == 4 and isinstance(res["pareto"], list)
-    for name in ("designs.csv", "checkpoint.pkl", "metadata.json", "pareto.png"):
+    for name in ("designs.csv", "checkpoint.pkl", "metadata.json", "pareto.png", "validation.md",
+                 "validation.json"):
         assert (out / name).is_file(), name
     if res["best"] is not None:
         assert res["best"]["certified"] and len(res["best"]["K1"]) == 6

@@ -4,14 +4,15 @@ import numpy as np
 import pytest
 
 import jaxsusp as js
+from jaxsusp.metrics import FLAG_TYRE_LIFT
 
 CASES = [("passive", None), ("skyhook", None), ("fuzzy", "paper24"), ("fuzzy", "paper26"), ("fuzzy", "paper27")]
 RTOL = 5e-3  # the 0.5 %; measured agreement is ~1e-7
 
 
-def _compare(ours, ref, rtol=RTOL):
+def _compare(ours, ref, rtol=RTOL, flags=0):
     assert ref["success"]
-    assert bool(ours.valid)
+    assert int(ours.flags) == flags and bool(ours.valid) == (flags == 0)
     for key in ("rms_accel", "rms_zs", "max_deflection", "rms_tyre_load", "max_force"):
         assert float(getattr(ours, key)) == pytest.approx(ref[key], rel=rtol, abs=1e-9), key
 
@@ -48,9 +49,16 @@ def test_bump_road_matches_reference(plant, reference):
     bump = js.bump_road(height=0.03, length=1.0, speed=10.0, start=0.2)
     K = js.load_gains("paper24")
     # A hard bump: saturation, |F_a| near P_s·A_s, h clipped.  rtol 1e-9 (1e-10 costs 20×).
-    ref, _ = reference(("bump",), plant, "fuzzy", K, bump, duration=1.5, rtol=1e-9, atol=1e-11)
+    ref, X = reference(("bump",), plant, "fuzzy", K, bump, duration=1.5, rtol=1e-9, atol=1e-11)
     ours, _ = js.simulate(plant, js.FuzzyPDC(K), bump, duration=1.5)
-    _compare(ours, ref)
+    # The wheel leaves the road on this bump (the reference's own states say so): the run is
+    # flagged as tyre lift-off, its metrics still match.
+    static = (plant.ms + plant.mu) * plant.gravity
+    lift = np.abs(plant.kt * X[:, 1]) > static
+    assert lift.any()
+    _compare(ours, ref, flags=FLAG_TYRE_LIFT)
+    assert float(ours.tyre_lift_fraction) == pytest.approx(lift.mean(), abs=2e-3)
+    assert float(ours.peak_tyre_load) == pytest.approx(np.abs(plant.kt * X[:, 1]).max(), rel=1e-3)
 
 
 def test_stiff_candidate_is_simulated_correctly_or_flagged(plant, road, reference):

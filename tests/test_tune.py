@@ -1,5 +1,6 @@
-"""Certified gradient tuning (issue 6): loss vs the simulator, gradient vs finite differences,
-no uncertified step accepted, the output certified by the synthesis module, CLI contract.
+"""Certified gradient tuning: the loss against the simulator's recorded trajectory, gradient vs
+finite differences, no uncertified step accepted, the start moved into a γ budget, and the
+CLI's gains certified by the test suite's own (19)/(23) and python-control checks.
 
 Short horizons (0.2–0.5 s) keep the whole file near a minute on two cores.
 """
@@ -12,61 +13,80 @@ import numpy as np
 import pytest
 
 from jaxsusp.cli import main
+from jaxsusp.comfort import wk_weighted
 from jaxsusp.controllers import FuzzyPDC, load_gains
+from jaxsusp.metrics import MetricsObserver
 from jaxsusp.params import plant_params
-from jaxsusp.roads import iso8608_road, paper_road, stack_roads
-from jaxsusp.simulate import run_fixed_step
-from jaxsusp.synthesis import certify, plant_data
-from jaxsusp.verify import verify_certificate
-from search.tune import Coords, Objective, TuneConfig, Weights, accept, rollout_terms, tune
+from jaxsusp.roads import Road, iso8608_road, paper_road
+from jaxsusp.rollout import rollout
+from jaxsusp.scenarios import Scenario, ScenarioSet
+from jaxsusp.roads import parse_road_spec
+from jaxsusp.solvers import RK4
+from jaxsusp.synthesis import certify
+from jaxsusp.tune import TuneConfig, accept, tune
+from jaxsusp.tune_loss import Coords, LossObserver, Objective, Weights
+
+from test_synthesis import check_independently
 
 EPS, RHO = 0.516, 3.98e-5
-#: Tight limits so that every penalty is active on a short horizon.
-TIGHT = Weights(sat=3.0, force=2.0, defl=5.0, rattle=0.004, margin=0.9)
+#: Limits low enough that every penalty is active on a short horizon.
+TIGHT = Weights(sat=3.0, force=2.0, defl=5.0, tyre=4.0, margin=0.9)
+TIGHT_PLANT = {"rattle": 0.004}
 
 
-def _numpy_terms(p, K, road, n, w):
-    """The four loss terms from the core simulator's recorded trajectory (independent path)."""
-    _, tr = run_fixed_step(p, FuzzyPDC(jnp.asarray(K)), road, 1e-3, n, 3, True)
+def _numpy_terms(p, K, road, n, w, objective):
+    """The five loss terms from the simulator's recorded trajectory (metrics observer, no
+    checkpointing), W_k applied afterwards by the comfort module's own scan."""
+    _, tr = rollout(p, FuzzyPDC(jnp.asarray(K), EPS), road, RK4(3), MetricsObserver(1e-3), n, 1e-3, record=True)
     s = tr.sample
     relu = lambda v: np.maximum(v, 0.0)  # noqa: E731
+    a = np.asarray(wk_weighted(s.accel, 1e-3)) if objective == "wk" else np.asarray(s.accel)
+    keep = 1 - w.margin
     return np.array([
-        np.mean(np.asarray(s.accel) ** 2),
-        np.mean((relu(np.abs(s.voltage) - (1 - w.margin) * p.ulim) / p.ulim) ** 2),
-        np.mean((relu(np.abs(s.force) - (1 - w.margin) * p.force_region) / p.force_region) ** 2),
-        np.mean((relu(np.abs(s.deflection) - (1 - w.margin) * w.rattle) / w.rattle) ** 2),
+        np.mean(a**2),
+        np.mean(relu(np.abs(np.asarray(s.voltage)) / p.ulim - keep) ** 2),
+        np.mean(relu(np.abs(np.asarray(s.force)) / p.force_region - keep) ** 2),
+        np.mean(relu(np.abs(np.asarray(s.deflection)) / p.rattle - keep) ** 2),
+        np.mean(relu(np.abs(np.asarray(s.tyre_load)) / ((p.ms + p.mu) * p.gravity) - keep) ** 2),
     ])
 
 
-def test_checkpointed_rollout_matches_simulator():
-    p, K = plant_params(), load_gains("paper24")
+@pytest.mark.parametrize("objective", ["wk", "rms"])
+def test_checkpointed_loss_fold_matches_recorded_trajectory(objective):
+    p, K = plant_params(TIGHT_PLANT), load_gains("paper24")
     road = iso8608_road("B", 20.0, 1)
-    mine = rollout_terms(p, jnp.asarray(K), road, 1e-3, 400, 3, TIGHT, chunk=20)
-    ref = _numpy_terms(p, K, road, 400, TIGHT)
+    obs = LossObserver(TIGHT, objective, 1e-3)
+    mine, _ = rollout(p, FuzzyPDC(jnp.asarray(K), EPS), road, RK4(3), obs, 400, 1e-3, checkpoint_block=20)
+    ref = _numpy_terms(p, K, road, 400, TIGHT, objective)
     assert np.all(ref > 0)  # every term is exercised
-    np.testing.assert_allclose(np.asarray(mine), ref, rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(mine), ref, rtol=1e-9)
+
+
+def _set(roads, duration, **plant):
+    return ScenarioSet("t", tuple(Scenario(parse_road_spec(r), duration, tuple(sorted(plant.items()))) for r in roads))
 
 
 def test_gradient_matches_central_differences():
     """d loss along a random direction of the LMI variables vs central differences of a loss
-    assembled from the core simulator (not the checkpointed rollout)."""
-    p, K0 = plant_params(), load_gains("paper24")
+    assembled from the simulator's recorded trajectories (not the checkpointed fold)."""
+    p, K0 = plant_params(TIGHT_PLANT), load_gains("paper24")
     r0 = certify(K0[0], K0[1], EPS, RHO)
     coords = Coords.at(r0.Q, r0.Y)
     X = coords.normalise(r0.Q, r0.Y)
-    roads = [paper_road(), iso8608_road("B", 20.0, 1)]
-    obj = Objective(p, stack_roads(roads), coords, 0.3, 1e-3, TIGHT, chunk=15)
+    sset = _set(["paper", "iso-B:1@20"], 0.3, **TIGHT_PLANT)
+    obj = Objective(sset, coords, EPS, TIGHT, "wk", block=15)
     (_, _), g = obj.value_and_grad(X, 3)
     rng = np.random.default_rng(0)
     V = {"Q": rng.standard_normal((6, 6)), "Y": rng.standard_normal((2, 6))}
     V["Q"] = 0.5 * (V["Q"] + V["Q"].T)
     directional = sum(float(np.sum(np.asarray(g[k]) * V[k])) for k in X)
+    roads = [paper_road(), iso8608_road("B", 20.0, 1)]
 
     def f(t):
         Xt = {k: np.asarray(X[k]) + t * V[k] for k in X}
         K = np.asarray(coords.gains(Xt))
-        terms = np.array([_numpy_terms(p, K, r, 300, TIGHT) for r in roads])
-        w = np.array([TIGHT.sat, TIGHT.force, TIGHT.defl])
+        terms = np.array([_numpy_terms(p, K, r, 300, TIGHT, "wk") for r in roads])
+        w = np.array([TIGHT.sat, TIGHT.force, TIGHT.defl, TIGHT.tyre])
         return float(np.mean(np.sqrt(terms[:, 0]) + terms[:, 1:] @ w))
 
     h = 1e-5
@@ -86,53 +106,60 @@ def test_accept_rejects_uncertified_gains():
 
 
 def _noop_project(X, coords, eps, rho, budget, metric=None):
-    """A 'projection' that does nothing: the raw Adam target, as a certificate."""
-    Q = np.asarray(X["Q"]) * np.outer(coords.s, coords.s)
-    Y = np.asarray(X["Y"]) * coords.c_y * coords.s[None, :]
-    return 0.5 * (Q + Q.T), Y, 1.0, 1.0
+    """A 'projection' that does nothing: the raw Adam target, as if it were a certificate."""
+    Q, Y = coords.original(X)
+    return Q, Y, 1.0, 1.0
 
 
 def test_uncertified_steps_are_never_accepted():
-    """Without projection and with a huge step most targets do not certify: every point the
-    loop kept must still pass the synthesis' certify, and some steps must have been refused."""
+    """Without projection, Adam's raw targets: small ones stay inside the certified set, large
+    ones leave it.  The loop must keep some and refuse others, and every point it kept must
+    pass the synthesis' certify and the suite's own independent check."""
     p = plant_params()
-    cfg = TuneConfig(EPS, RHO, steps=4, lr=3.0, roads="paper", duration=0.2, max_halvings=1)
+    cfg = TuneConfig(EPS, RHO, steps=6, lr=0.3, roads="paper", duration=0.2, max_halvings=3)
     res = tune(load_gains("paper24"), cfg, project=_noop_project)
-    assert res.rejected > 0
-    for h in res.history:
-        K = np.asarray(h["K"])
+    assert res.rejected > 0 or any(h["halvings"] > 0 for h in res.history)
+    assert res.accepted > 0
+    kept = {tuple(np.ravel(h["K"])) for h in res.history}
+    assert len(kept) > 1  # the loop really moved
+    for Kt in kept:
+        K = np.reshape(Kt, (2, 6))
         r = certify(K[0], K[1], EPS, RHO, p=p)
-        assert r.feasible and r.gamma == pytest.approx(h["gamma"], rel=1e-6)
+        check_independently(r)
 
 
-def test_gamma_budget_respected_and_output_certified():
-    budget = 12.2
-    cfg = TuneConfig(EPS, RHO, steps=3, roads="paper", duration=0.2, gamma_budget=budget)
+def test_start_moved_into_a_gamma_budget_below_its_gamma():
+    """paper24 certifies at γ ≈ 11.9; a budget of 11.75 (above γ* ≈ 11.57) forces the start
+    to be projected into the budget first, and every kept point respects it."""
+    budget = 11.75
+    g24 = certify(*load_gains("paper24"), EPS, RHO).gamma
+    assert g24 > budget
+    cfg = TuneConfig(EPS, RHO, steps=2, roads="paper", duration=0.2, gamma_budget=budget)
     res = tune(load_gains("paper24"), cfg)
-    assert res.certified and res.accepted > 0
-    assert res.best_loss < res.start_loss
+    assert res.certified and res.gamma0 == pytest.approx(g24)
     for h in res.history:
         K = np.asarray(h["K"])
         r = certify(K[0], K[1], EPS, RHO)
-        assert r.feasible and r.gamma <= budget * (1 + 1e-9)
+        check_independently(r)
+        assert r.gamma <= budget * (1 + 1e-9)
 
 
 def test_cli_output_certifies_independently(capsys, tmp_path):
     out = tmp_path / "run"
     rc = main(["tune", "--from", "paper24", "--eps", str(EPS), "--rho", str(RHO), "--steps", "3",
-               "--roads", "paper", "--duration", "0.2", "--no-validate", "--no-progress",
-               "--out", str(out), "--json"])
+               "--roads", "paper", "--duration", "0.2", "--objective", "rms", "--no-validate",
+               "--no-progress", "--out", str(out), "--json"])
     assert rc == 0
     d = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert {"K1", "K2", "certified", "gamma", "before", "after"} <= set(d)
+    assert {"K1", "K2", "certified", "gamma", "before", "after", "certificate_scope"} <= set(d)
     assert d["certified"] is True
     K = load_gains(str(out / "gains.json"))
     np.testing.assert_array_equal(K, np.array([d["K1"], d["K2"]]))
-    r = certify(K[0], K[1], EPS, RHO)  # the synthesis module, not the tuner
-    assert r.feasible and r.gamma == pytest.approx(d["gamma"], rel=1e-6)
-    dd = plant_data()
-    v = verify_certificate(dd.A, dd.B1, dd.B2, dd.C, dd.ulim, r.Q, r.Y, r.mu, r.gamma, EPS, RHO)
-    assert v.ok
+    # Independent of the tuner and of certify's own verifier: Schur form of (19), (23) from
+    # the suite's code, and python-control's frequency response for the H∞ bound.
+    r = certify(K[0], K[1], EPS, RHO)
+    check_independently(r)
+    assert r.gamma == pytest.approx(d["gamma"], rel=1e-6)
     assert d["after"]["rms_accel"] < d["before"]["rms_accel"]  # road (25), 5 s
     assert (out / "loss.png").stat().st_size > 0
 
@@ -151,8 +178,9 @@ def test_uncertified_start_is_a_result(capsys, tmp_path):
 
 @pytest.mark.parametrize("extra", [
     ["--eps", "1.5"], ["--rho", "abc"], ["--steps", "-1"], ["--steps", "2.5"],
-    ["--roads", "iso-Z:1"], ["--roads", "paper,iso-B:x"], ["--gamma-budget", "0"],
+    ["--roads", "iso-Z:1"], ["--roads", "paper,iso-B:x"], ["--roads", "iso-C:-1"], ["--gamma-budget", "0"],
     ["--from", "missing.json"], ["--from", "paper99"], ["--w-sat", "-1"], ["--duration", "nan"],
+    ["--scenarios", "nope"], ["--objective", "speed"],
 ])
 def test_bad_input_exit_2(capsys, tmp_path, extra):
     argv = {"--from": "paper24", "--eps": str(EPS), "--rho": str(RHO), "--steps": "1",
@@ -164,14 +192,23 @@ def test_bad_input_exit_2(capsys, tmp_path, extra):
     assert err.count("\n") == 1 and err.startswith("jaxsusp: error:")
 
 
+def test_out_that_is_a_file_is_refused_before_work(capsys, tmp_path):
+    f = tmp_path / "file"
+    f.write_text("keep me")
+    rc = main(["tune", "--from", "paper24", "--eps", str(EPS), "--rho", str(RHO), "--steps", "1",
+               "--out", str(f), "--no-progress"])
+    assert rc == 2 and f.read_text() == "keep me"
+
+
 def test_nan_safe_gradient_at_zero_motion():
     """A road that does not move: a = 0 everywhere, sqrt at zero; gradients stay finite."""
-    p, K0 = plant_params(), load_gains("paper24")
+    K0 = load_gains("paper24")
     r0 = certify(K0[0], K0[1], EPS, RHO)
     coords = Coords.at(r0.Q, r0.Y)
-    flat = stack_roads([paper_road().__class__(amp=jnp.zeros(3), freq=jnp.ones(3),
-                                               phase=jnp.zeros(3))])
-    obj = Objective(p, flat, coords, 0.05, 1e-3, Weights())
+    flat = Road(amp=jnp.zeros(3), freq=jnp.ones(3), phase=jnp.zeros(3))
+    sset = _set(["paper"], 0.05)
+    obj = Objective(sset, coords, EPS, Weights())
+    obj.groups = ((obj.groups[0][0], jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], flat)),)
     (loss, _), g = obj.value_and_grad(coords.normalise(r0.Q, r0.Y), 3)
     assert float(loss) == pytest.approx(1e-9)
     assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(g))

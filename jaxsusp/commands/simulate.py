@@ -17,7 +17,7 @@ def register(sub) -> None:
                    help="vehicle speed [m/s] of a road that names none (ISO default 20, bump 10)")
     p.add_argument("--seed", type=number_type("--seed", lo=0, integer=True), default=0,
                    help="seed of an ISO road that names none")
-    p.add_argument("--duration", type=number_type("--duration", positive=True), default=5.0,
+    p.add_argument("--duration", type=number_type("--duration", positive=True, hi=3600.0), default=5.0,
                    help="horizon [s] (default 5)")
     p.add_argument("--dt", type=number_type("--dt", positive=True), default=1e-3,
                    help="sample interval of metrics [s]")
@@ -35,6 +35,10 @@ def run(args: argparse.Namespace) -> int:
     from ..roads import parse_road_spec
     from ..simulate import simulate
 
+    if args.plot:
+        from ..plotting import check_figure_path
+
+        check_figure_path(args.plot)
     plant = plant_params(parse_assignments(args.set))
     ctrl = make_controller(args.controller, args.gains)
     spec = parse_road_spec(args.road, seed=args.seed, speed=args.speed)

@@ -1,0 +1,223 @@
+"""``jaxsusp tune --from paper24|FILE.json --eps E --rho R [--scenarios NAME|FILE | --roads ...]
+[--objective wk|rms] [--gamma-budget G] [--steps N] [--out DIR] [--json]``: certified tuning.
+
+``--json`` prints one object: K1, K2, certified, gamma (from :func:`jaxsusp.synthesis.certify`
+on the final gains, not from the tuner), ``before`` and ``after`` metrics on road (25), and the
+train/validation table.  DIR (default ``results/tune/run``) gets ``gains.json`` (only when the
+final gains are certified), ``loss.png``, ``validation.csv``, ``validation.md`` and
+``history.csv``.  A start that does not certify is a result (exit 0, ``"certified": false``);
+bad input exits 2 before any work.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from ..parsing import number_type
+
+DEFAULT_OUT = "results/tune/run"
+#: Metrics of the before/after tables.
+METRICS = ("wk_rms_accel", "rms_accel", "max_voltage", "saturation_fraction", "cert_violation",
+           "max_force", "max_deflection", "rms_tyre_ratio", "valid")
+
+
+def register(subparsers) -> None:
+    from ..tune import DEFAULT_TRAIN_ROADS, TuneConfig
+    from ..tune_loss import OBJECTIVES, Weights
+
+    d, w = TuneConfig(0.5, 1.0), Weights()
+    ps = subparsers.add_parser("tune", help="gradient tuning of K1, K2 that stays LMI-certified")
+    ps.add_argument("--from", dest="start", required=True, help="paper24|paper26|paper27 or a gains file")
+    ps.add_argument("--eps", required=True, type=number_type("--eps"), help="saturation sector, in (0, 1)")
+    ps.add_argument("--rho", required=True, type=number_type("--rho"), help="ellipsoid level rho_p > 0")
+    ps.add_argument("--steps", type=number_type("--steps", lo=0, integer=True), default=d.steps)
+    ps.add_argument("--scenarios", metavar="NAME|FILE",
+                    help="training scenario set: train | validation | a JSON/TOML file (default: --roads)")
+    ps.add_argument("--roads", default=DEFAULT_TRAIN_ROADS,
+                    help=f"training roads on the nominal car, comma separated ({DEFAULT_TRAIN_ROADS})")
+    ps.add_argument("--duration", type=number_type("--duration", positive=True, hi=600), default=d.duration,
+                    help="horizon of --roads [s]")
+    ps.add_argument("--objective", choices=OBJECTIVES, default=d.objective,
+                    help="ride objective: wk (ISO 2631-1 weighted RMS, default) | rms")
+    ps.add_argument("--validation", default="validation", metavar="NAME|FILE",
+                    help="scenario set of the before/after table (default validation)")
+    ps.add_argument("--gamma-budget", type=number_type("--gamma-budget", positive=True),
+                    help="accept only gains certified with gamma <= G (default: unbounded)")
+    ps.add_argument("--lr", type=number_type("--lr", positive=True), default=d.lr, help="peak Adam step")
+    for name, v, what in (("w-sat", w.sat, "voltage beyond u_lim"), ("w-force", w.force, "|F_a| > 800 N"),
+                          ("w-defl", w.defl, "travel beyond the rattle space"),
+                          ("w-tyre", w.tyre, "tyre load beyond the static load")):
+        ps.add_argument(f"--{name}", type=number_type(f"--{name}", lo=0.0), default=v, help=f"weight on {what}")
+    ps.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory ({DEFAULT_OUT})")
+    ps.add_argument("--no-validate", action="store_true", help="skip the validation table")
+    ps.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ps.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    ps.set_defaults(func=run)
+
+
+def prepare_out_dir(path: str | Path) -> Path:
+    """Create the output directory, or raise InputError naming why it cannot be used."""
+    from ..errors import InputError
+
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".jaxsusp-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise InputError(f"--out {out}: cannot write there ({e.strerror})") from None
+    return out
+
+
+def scenario_rows(K_before, K_after, eps, sets) -> list[dict]:
+    """Rows {set, scenario, <metric>_before, <metric>_after} on each named scenario set."""
+    import numpy as np
+
+    from ..scenarios import simulate_scenarios
+
+    K = np.stack([K_before, K_after])
+    rows = []
+    for sset in sets:
+        m = simulate_scenarios(sset, K, eps=eps)
+        for i, name in enumerate(sset.names):
+            row = {"set": sset.name, "scenario": name}
+            for metric in METRICS:
+                v = np.asarray(getattr(m, metric))[i]
+                row[f"{metric}_before"] = bool(v[0]) if metric == "valid" else float(v[0])
+                row[f"{metric}_after"] = bool(v[1]) if metric == "valid" else float(v[1])
+            rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    """The before/after table as Markdown (W_k RMS change in percent)."""
+    head = ["set", "scenario", "W_k before", "W_k after", "change", "max |u| after [V]",
+            "sat after", "cert. viol. after", "max |F_a| after [N]", "valid after"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        b, a = r["wk_rms_accel_before"], r["wk_rms_accel_after"]
+        ch = f"{100 * (a / b - 1):+.1f} %" if b and a == a else "n/a"
+        cells = [r["set"], r["scenario"], f"{b:.4g}", f"{a:.4g}", ch, f"{r['max_voltage_after']:.3g}",
+                 f"{r['saturation_fraction_after']:.3g}", f"{r['cert_violation_after']:.3g}",
+                 f"{r['max_force_after']:.4g}", str(r["valid_after"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_history(history: list[dict], labels: list[str], path: Path) -> None:
+    """Loss and per-scenario ride objective against the step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..io import save_figure
+
+    k = [h["step"] for h in history]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax[0].plot(k, [h["loss"] for h in history], "k.-")
+    ax[0].set(xlabel="step", ylabel="training loss", title="loss (ride + penalties)")
+    for i, lab in enumerate(labels):
+        ax[1].plot(k, [h["rms"][i] for h in history], ".-", label=lab)
+    ax[1].set(xlabel="step", ylabel="ride objective [m/s²]", title="per training scenario")
+    ax[1].legend(fontsize=7)
+    g = ax[1].twinx()
+    g.plot(k, [h["gamma"] for h in history], "r--", lw=1)
+    g.set_ylabel("certified γ", color="r")
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from ..cli import emit
+    from ..controllers import format_gains, gains_json, load_gains
+    from ..io import nan_to_none, write_csv, write_json
+    from ..params import plant_params
+    from ..roads import paper_road
+    from ..scenarios import load_scenarios
+    from ..simulate import simulate_batch
+    from ..synthesis import certify, check_eps_rho
+    from ..tune import TuneConfig, roads_scenarios, tune
+    from ..tune_loss import Weights
+
+    eps, rho = check_eps_rho(args.eps, args.rho)
+    K0 = load_gains(args.start)
+    train = load_scenarios(args.scenarios) if args.scenarios else roads_scenarios(args.roads, args.duration)
+    valid = None if args.no_validate else load_scenarios(args.validation)
+    out = prepare_out_dir(args.out)
+    cfg = TuneConfig(eps, rho, steps=args.steps, lr=args.lr, gamma_budget=args.gamma_budget,
+                     scenarios=train, objective=args.objective,
+                     weights=Weights(args.w_sat, args.w_force, args.w_defl, args.w_tyre))
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps + 1, desc="tune", unit="step", leave=False)
+
+    def on_step(k, info):
+        if bar is not None:
+            bar.set_postfix(loss=f"{info['loss']:.4f}", gamma=f"{info['gamma']:.3g}", refresh=False)
+            bar.update(1)
+
+    t0 = time.perf_counter()
+    res = tune(K0, cfg, on_step=on_step)
+    if bar is not None:
+        bar.close()
+    result = {"certified": False, "gamma": None, "K1": None, "K2": None, "from": args.start,
+              "eps": eps, "rho": rho, "gamma_budget": cfg.gamma_budget, "gamma_start": res.gamma0,
+              "objective": cfg.objective, "scenarios": train.name, "steps": cfg.steps,
+              "accepted": res.accepted, "rejected": res.rejected, "retracted": res.retracted,
+              "steps_run": res.steps_run, "start_loss": res.start_loss, "best_loss": res.best_loss,
+              "grad_time_s": res.grad_time, "step_time_s": res.step_time, "reason": res.reason,
+              "train_scenarios": res.road_labels, "out": str(out)}
+    K_after = None
+    if res.certified:
+        # The reported certificate comes from the synthesis module, not the tuning loop.
+        c = certify(res.K[0], res.K[1], eps, rho)
+        if c.feasible:
+            K_after = res.K
+            result.update(certified=True, gamma=c.gamma, K1=K_after[0].tolist(), K2=K_after[1].tolist(),
+                          certificate_scope={k: c.as_dict().get(k) for k in
+                                             ("guaranteed_road_energy", "ellipsoid_in_ts_region")})
+            write_json(out / "gains.json", gains_json(K_after, eps=eps, rho=rho, gamma=c.gamma, certified=True,
+                                                      tuned_from=args.start, gamma_budget=cfg.gamma_budget))
+        else:
+            result["reason"] = f"final gains failed certify ({c.status})"
+    K_out = K_after if K_after is not None else K0
+    m = simulate_batch(plant_params(), np.stack([K0, K_out]), paper_road(), 5.0, eps=eps)
+    result["before"] = {k: m.to_dict(0)[k] for k in METRICS}
+    result["after"] = {k: m.to_dict(1)[k] for k in METRICS} if K_after is not None else None
+    rows = [] if valid is None else scenario_rows(K0, K_out, eps, [train, valid])
+    if rows:
+        header = list(rows[0])
+        write_csv(out / "validation.csv", header, [[r[k] for k in header] for r in rows])
+        from ..io import write_atomic
+
+        write_atomic(out / "validation.md", markdown(rows))
+        result["validation"] = rows
+    if res.history:
+        plot_history(res.history, res.road_labels, out / "loss.png")
+        cols = ["step", "loss", "gamma", "substeps", "certified", "retracted", "halvings"]
+        write_csv(out / "history.csv", cols + [f"ride_{lab}" for lab in res.road_labels],
+                  [[h[c] for c in cols] + h["rms"] for h in res.history])
+    result["wall_s"] = time.perf_counter() - t0
+    lines = [f"tune from {args.start} at eps={eps:g} rho={rho:g} (gamma budget {cfg.gamma_budget or 'none'}, "
+             f"objective {cfg.objective}, scenarios {train.name}): certified={result['certified']}"
+             + (f", gamma = {result['gamma']:.4g} (start {res.gamma0:.4g})" if result["certified"]
+                else f" ({result['reason']})"),
+             f"  {res.steps_run} of {cfg.steps} steps: {res.accepted} kept, {res.rejected} without a "
+             f"certified point, {res.retracted} retracted; {res.step_time:.2f} s/step; "
+             f"loss {res.start_loss:.4g} -> {res.best_loss:.4g}"]
+    if K_after is not None:
+        lines += [f"  K{i + 1} = {row}" for i, row in enumerate(format_gains(K_after))]
+    if rows:
+        lines += ["", markdown(rows)]
+    lines.append(f"  files in {out}")
+    emit(nan_to_none(result), args.json, text="\n".join(lines))
+    return 0

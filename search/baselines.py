@@ -1,0 +1,80 @@
+"""Baselines and validation: passive, skyhook and the paper's gains on a scenario set, and
+the re-simulation of a search's non-dominated designs on held-out scenarios.
+
+A *summary* (one dict per controller) holds, per scenario, the W_k RMS and the metrics the
+envelope constrains, and over the set the means of :data:`search.evaluate.MEAN_METRICS`,
+the worst saturation and certificate violation, and whether every envelope constraint holds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from jaxsusp.controllers import PRESETS, Passive, Skyhook, load_gains
+from jaxsusp.params import static_tyre_load
+
+from .evaluate import MEAN_METRICS, EvalSetup, Envelope, passive_contact
+
+PER_SCENARIO = ("wk_rms_accel", "rms_accel", "rms_tyre_ratio", "saturation_fraction", "cert_violation",
+                "max_force", "max_deflection", "peak_tyre_load", "road_energy", "valid")
+
+
+def _summary(m, j: int, sset, envelope: Envelope, contact) -> dict:
+    """Summary of member ``j`` of metrics ``m`` (arrays (S, N)) on scenario set ``sset``."""
+    out = {k: float(np.mean(np.asarray(getattr(m, k))[:, j])) for k in MEAN_METRICS}
+    per = {}
+    for s, sc in enumerate(sset):
+        row = {k: (bool(np.asarray(getattr(m, k))[s, j]) if k == "valid" else float(np.asarray(getattr(m, k))[s, j]))
+               for k in PER_SCENARIO}
+        p = sc.params()
+        fails = []
+        if not row["valid"]:
+            fails.append("invalid run")
+        if envelope.max_saturation is not None and row["saturation_fraction"] > envelope.max_saturation:
+            fails.append("saturation")
+        if envelope.min_cert_validity is not None and row["cert_violation"] > 1 - envelope.min_cert_validity:
+            fails.append("certificate validity")
+        if envelope.tyre_contact and contact[s] and row["peak_tyre_load"] > float(static_tyre_load(p)):
+            fails.append("tyre contact")
+        if envelope.travel and row["max_deflection"] > float(p.rattle):
+            fails.append("travel")
+        if envelope.max_force is not None and row["max_force"] > envelope.max_force:
+            fails.append("force")
+        row["fails"] = fails
+        per[sc.name] = row
+    out["scenarios"] = per
+    out["worst_saturation"] = max(r["saturation_fraction"] for r in per.values())
+    out["worst_cert_violation"] = max(r["cert_violation"] for r in per.values())
+    out["envelope_met"] = all(not r["fails"] for r in per.values())
+    return out
+
+
+def ideal_force_summary(ctrl, setup: EvalSetup) -> dict:
+    """Summary of an ideal-force baseline (no voltage: saturation 0, certificate not applicable)."""
+    from jaxsusp.metrics import Metrics
+    from jaxsusp.simulate import simulate
+
+    sset = setup.scenario_set()
+    runs = [simulate(sc.params(), ctrl, sc.road.build(), sc.duration, setup.dt)[0] for sc in sset]
+    m = Metrics(*(np.array([[float(getattr(r, f))] for r in runs]) for f in Metrics._fields))
+    return _summary(m, 0, sset, setup.envelope, passive_contact(setup.scenarios, setup.dt))
+
+
+def gains_summaries(K: np.ndarray, eps: np.ndarray, setup: EvalSetup) -> list[dict]:
+    """Summaries of N PDC gain sets ``K`` (N, 2, 6) designed at sectors ``eps`` (N,)."""
+    from jaxsusp.scenarios import simulate_scenarios
+
+    sset = setup.scenario_set()
+    m = simulate_scenarios(sset, K, eps=eps, dt=setup.dt, stiff="implicit")
+    contact = passive_contact(setup.scenarios, setup.dt)
+    return [_summary(m, j, sset, setup.envelope, contact) for j in range(len(K))]
+
+
+def baseline_summaries(setup: EvalSetup, presets=("paper24",)) -> dict[str, dict]:
+    """Passive, skyhook and published gains (each at its own ε) on the setup's scenario set."""
+    out = {"passive": ideal_force_summary(Passive(), setup), "skyhook": ideal_force_summary(Skyhook(), setup)}
+    if presets:
+        K = np.stack([load_gains(n) for n in presets])
+        eps = np.array([PRESETS[n]["eps"] for n in presets])
+        out.update(zip(presets, gains_summaries(K, eps, setup)))
+    return out
