@@ -77,6 +77,7 @@ class Sample(NamedTuple):
     voltage_ratio: jnp.ndarray  #: |u| / u_lim (before saturation)
     force_ratio: jnp.ndarray  #: |F_a| / force_region
     travel_ratio: jnp.ndarray  #: |z_s − z_u| / rattle
+    cert_ratio: jnp.ndarray  #: max(|F_a|/force_region, ε|u|/u_lim): > 1 outside the certificate's premises
     road_velocity: jnp.ndarray  #: w = ż_r [m/s]
     sqrt_arg: jnp.ndarray  #: P_s − |F_a|/A_s: the model is valid while it is positive [Pa]
     f: jnp.ndarray  #: nonlinearity (4)
@@ -94,14 +95,14 @@ def observe(m: PlantMatrices, ctrl: Controller, road: Road, x: Float[Array, "6"]
         u = 0.0 * force
         arg = p.Ps + 0.0 * force  # an ideal force has no square root to leave
         accel = m.c @ xe
-        outside_cert = jnp.abs(force) > p.force_region
+        cert_ratio = jnp.abs(force) / p.force_region
     else:
         force = x[4]
         u = ctrl.voltage(p, x)
         # The model holds only while |F_a| < P_s·A_s, whatever the sign of x6.
         arg = p.Ps - jnp.abs(x[4]) / p.As
         accel = m.c @ x
-        outside_cert = (jnp.abs(force) > p.force_region) | (jnp.abs(u) > p.ulim / ctrl.eps)
+        cert_ratio = jnp.maximum(jnp.abs(force) / p.force_region, jnp.abs(u) * ctrl.eps / p.ulim)
     f = nonlinearity(p, x[4], x[5])
     tyre = p.kt * x[1]
     return Sample(
@@ -113,13 +114,14 @@ def observe(m: PlantMatrices, ctrl: Controller, road: Road, x: Float[Array, "6"]
         voltage=u,
         saturated=jnp.abs(u) > p.ulim,
         outside_ts=jnp.abs(force) > p.force_region,
-        outside_cert=outside_cert,
+        outside_cert=cert_ratio > 1.0,
         tyre_ratio=tyre / static_tyre_load(p),
         tyre_lift=jnp.abs(tyre) > static_tyre_load(p),
         road_velocity=w,
         voltage_ratio=jnp.abs(u) / p.ulim,
         force_ratio=jnp.abs(force) / p.force_region,
         travel_ratio=jnp.abs(x[0]) / p.rattle,
+        cert_ratio=cert_ratio,
         sqrt_arg=arg,
         f=f,
         h1=membership(p, f),

@@ -1,4 +1,4 @@
-"""The plant of SPEC §1–2: state-space matrices (3), the nonlinearity (4), the T-S vertices (6).
+"""The plant (docs/model.md): state-space matrices (3), the nonlinearity (4), the T-S vertices (6).
 
 This module is the single source of the plant matrices: the simulator, the LMI synthesis and
 the scipy reference all take them from here.  Functions accept a :class:`PlantParams` whose

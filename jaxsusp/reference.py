@@ -1,4 +1,4 @@
-"""An independent reference: the plant of SPEC §1 written out in plain numpy for scipy.
+"""An independent reference: the plant of (1)–(4) written out in plain numpy for scipy.
 
 Deliberately shares no code with the JAX simulator (not even :mod:`jaxsusp.model`): the
 equations are typed again from the paper so that a mistake in one is caught by the other.
@@ -33,7 +33,7 @@ def _plant(p):
 
 def reference_simulate(p, controller: str, K, road, duration=5.0, dt=1e-3, rtol=1e-10, atol=1e-12,
                        method="DOP853", max_step=np.inf):
-    """Metrics dict (SPEC §4 subset) and the sampled states, by solve_ivp.
+    """Metrics dict (a subset of docs/metrics.md) and the sampled states, by solve_ivp.
 
     ``controller``: ``passive``, ``skyhook`` or ``fuzzy`` (``K`` of shape (2, 6)).
     Samples on t_k = k·dt, k = 1…n, as the JAX simulator does.

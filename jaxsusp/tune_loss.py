@@ -6,9 +6,15 @@ K (the certified set is convex in (Q, Y), not in K).
 
 Loss, a mean over the scenarios of a set: the ride objective — W_k-weighted RMS acceleration
 (ISO 2631-1, ``objective="wk"``) or plain RMS acceleration (``"rms"``) [m/s²] — plus smooth
-penalties on what the ranking constrains, each ``w·mean(relu(|v| − (1 − margin)·limit)/limit)²``:
-voltage beyond u_lim (saturation), |F_a| beyond the T-S region, travel beyond the rattle space,
-dynamic tyre load beyond the static load.  The rollout is the simulator's own
+penalties on what the search's envelope constrains, in the envelope's own terms:
+
+* the share of time saturated (|u| > u_lim) and the share outside the certificate's premises
+  (|F_a| > 800 N or |u| > u_lim/ε), each smoothed by a logistic step of relative width
+  ``width`` and penalised ``w·relu(share − (1 − share_margin)·limit)²``: the envelope allows
+  1 % of the time, and a quadratic penalty on every overshoot's size (measured: it pulled a
+  design that saturated 0.9 % of the time to +30–90 % W_k) is a different, stricter goal;
+* peaks: ``w·mean(relu(|v|/limit − (1 − margin))²)`` for travel beyond the rattle space and
+  the dynamic tyre load beyond the static load.  The rollout is the simulator's own
 (:func:`jaxsusp.rollout.rollout`) with :class:`LossObserver`, in ``jax.checkpoint``-ed blocks
 of ~sqrt(n) samples: reverse-mode memory grows like sqrt(n) (XLA temp 0.44 MB at 5 s, 1.0 MB
 at 20 s; 38 and 151 MB without).
@@ -37,18 +43,22 @@ from .solvers import RK4
 
 OBJECTIVES = ("wk", "rms")
 #: Loss terms per scenario, in this order: objective², then the four penalties.
-TERMS = ("objective", "voltage", "force", "travel", "tyre")
+TERMS = ("objective", "saturation", "certificate", "travel", "tyre")
 
 
 @dataclass(frozen=True)
 class Weights:
     """Penalty weights (dimensionless) and where the penalties start."""
 
-    sat: float = 1000.0  #: on (|u| beyond the voltage threshold / u_lim)²
-    force: float = 1000.0  #: on (|F_a| beyond the force threshold / F_region)²
+    sat: float = 1e4  #: on (saturated share beyond its threshold)²
+    cert: float = 1e4  #: on (share outside the certificate's premises beyond its threshold)²
     defl: float = 100.0  #: on (|x1| beyond the travel threshold / rattle)²
     tyre: float = 100.0  #: on (k_t·|x2| beyond the tyre threshold / static load)²
-    margin: float = 0.05  #: penalties start at (1 − margin) × each limit
+    margin: float = 0.05  #: peak penalties start at (1 − margin) × each limit
+    max_saturation: float = 0.01  #: the envelope's share of time saturated
+    max_cert_violation: float = 0.01  #: the envelope's share of time outside the premises
+    share_margin: float = 0.5  #: share penalties start at (1 − share_margin) × each limit
+    width: float = 0.02  #: relative width of the logistic step that smooths a share
 
 
 @dataclass(frozen=True)
@@ -101,11 +111,12 @@ class LossObserver(Observer):
         state, terms = acc
         state, wk = wk_step(state, s.accel, self.wk)
         a = wk if self.objective == "wk" else s.accel
-        keep = 1.0 - self.weights.margin
+        w = self.weights
+        keep = 1.0 - w.margin
         return state, terms + jnp.stack([
             a**2,
-            jax.nn.relu(s.voltage_ratio - keep) ** 2,
-            jax.nn.relu(s.force_ratio - keep) ** 2,
+            jax.nn.sigmoid((s.voltage_ratio - 1.0) / w.width),
+            jax.nn.sigmoid((s.cert_ratio - 1.0) / w.width),
             jax.nn.relu(s.travel_ratio - keep) ** 2,
             jax.nn.relu(jnp.abs(s.tyre_ratio) - keep) ** 2,
         ])
@@ -131,8 +142,16 @@ def _loss(X, s, c_y, eps, groups, observer, n_steps, blocks, substeps, dt, w: We
                            checkpoint_block=b)[0]
         terms.append(jax.vmap(one)(plants, roads))
     terms = jnp.concatenate(terms)  # (S, len(TERMS))
+    return penalised(terms, w)
+
+
+def penalised(terms, w: Weights):
+    """(mean loss, ride per scenario) from the mean terms (S, len(TERMS)) of each scenario."""
     ride = jnp.sqrt(terms[:, 0] + 1e-18)  # the floor keeps d sqrt finite at a = 0
-    per = ride + terms[:, 1:] @ jnp.array([w.sat, w.force, w.defl, w.tyre])
+    keep = 1.0 - w.share_margin
+    per = (ride + w.sat * jax.nn.relu(terms[:, 1] - keep * w.max_saturation) ** 2
+           + w.cert * jax.nn.relu(terms[:, 2] - keep * w.max_cert_violation) ** 2
+           + w.defl * terms[:, 3] + w.tyre * terms[:, 4])
     return jnp.mean(per), ride
 
 

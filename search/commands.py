@@ -51,7 +51,8 @@ def _common(p) -> None:
 
 def register_search(sub) -> None:
     p = sub.add_parser("search", help="genetic search over (eps, rho_p, delta): certified designs ranked")
-    p.add_argument("--generations", type=number_type("--generations", lo=1, hi=10000, integer=True), default=15)
+    p.add_argument("--generations", type=number_type("--generations", lo=1, hi=10000, integer=True), default=None,
+                   help="generations (default 15; with --resume: the run's own count unless given, to extend it)")
     p.add_argument("--population", type=number_type("--population", lo=2, hi=4096, integer=True), default=24)
     p.add_argument("--seed", type=number_type("--seed", lo=0, integer=True), default=0)
     p.add_argument("--eps-range", type=number_type("--eps-range"), nargs=2, default=(0.01, 0.99), metavar=("LO", "HI"))
@@ -94,7 +95,7 @@ def _config(args):
 
     validation = None if str(args.validation).lower() == "none" else args.validation
     return SearchConfig(
-        generations=args.generations, population=args.population, seed=args.seed,
+        generations=args.generations or 15, population=args.population, seed=args.seed,
         eps_bounds=tuple(args.eps_range), log_rho_bounds=tuple(args.log_rho_range),
         delta_bounds=tuple(args.delta_range), scenarios=args.scenarios, validation=validation,
         objectives=args.objectives, envelope=_envelope(args), stiff=args.stiff,
@@ -156,7 +157,11 @@ def run_search_cmd(args: argparse.Namespace) -> int:
     if args.resume:
         state = load_checkpoint(out)
         start = int(state["generation"])
-        total = max(int(state["config"]["generations"]), cfg.generations)
+        saved = int(state["config"]["generations"])
+        if args.generations is not None and args.generations < saved:
+            raise InputError(f"--generations {args.generations} is fewer than the run's own {saved}: "
+                             "a resumed run can only be extended")
+        cfg.generations = total = args.generations or saved
     elif not args.overwrite and (out / "checkpoint.pkl").exists():
         raise InputError(f"{out} already holds a run: use --resume {out}, --overwrite or another --out")
     check_out_dir(out)

@@ -1,4 +1,4 @@
-"""``jaxsusp simulate`` per SPEC §6: JSON keys, plots, and exit status 2 on bad input."""
+"""``jaxsusp simulate`` per docs/cli.md: JSON keys, plots, and exit status 2 on bad input."""
 
 import json
 import subprocess

@@ -27,7 +27,7 @@ def test_output_matrix_is_the_third_row_of_A(plant):
 
 
 def test_f_bounds_of_the_spec(plant):
-    """|F_a| ≤ 800 N gives f in [2820, 3568] (SPEC §1)."""
+    """|F_a| ≤ 800 N gives f in [2820, 3568] (docs/model.md)."""
     assert float(nonlinearity(plant, 800.0, 1.0)) == pytest.approx(2820, abs=1)
     assert float(nonlinearity(plant, -800.0, 1.0)) == pytest.approx(3568, abs=1)
     assert float(nonlinearity(plant, 4000.0, 1.0)) == 0.0  # past P_s·A_s: floored, flagged elsewhere

@@ -82,7 +82,11 @@ def test_rk4_beyond_its_stability_limit_is_wrong(plant, road, reference):
     answer that still looks plausible, and the automatic choice does not."""
     K = js.load_gains("paper26")
     ref, _ = reference(("paper", "fuzzy", "paper26"), plant, "fuzzy", K, road)
-    bad, _ = js.simulate(plant, js.FuzzyPDC(K), road, substeps=6)
+    # 5 substeps: a step 1.62x RK4's stability limit for paper26's closed loop.  How wrong the
+    # answer comes out depends on rounding (the unstable mode grows from it until saturation
+    # bounds it): at 1.35x it was 0.13 % off, and 0.076 % once the road's phasors were rotated
+    # instead of re-evaluated; at 1.62x it is 0.17 % off, still a plausible number.
+    bad, _ = js.simulate(plant, js.FuzzyPDC(K), road, substeps=5)
     good, _ = js.simulate(plant, js.FuzzyPDC(K), road)
     assert abs(float(bad.rms_accel) / ref["rms_accel"] - 1) > 1e-3
     assert abs(float(good.rms_accel) / ref["rms_accel"] - 1) < 1e-5

@@ -30,7 +30,8 @@ from test_synthesis import check_independently
 
 EPS, RHO = 0.516, 3.98e-5
 #: Limits low enough that every penalty is active on a short horizon.
-TIGHT = Weights(sat=3.0, force=2.0, defl=5.0, tyre=4.0, margin=0.9)
+TIGHT = Weights(sat=3e3, cert=2e3, defl=5.0, tyre=4.0, margin=0.9, max_saturation=1e-4,
+                max_cert_violation=1e-4, width=0.3)
 TIGHT_PLANT = {"rattle": 0.004}
 
 
@@ -42,13 +43,24 @@ def _numpy_terms(p, K, road, n, w, objective):
     relu = lambda v: np.maximum(v, 0.0)  # noqa: E731
     a = np.asarray(wk_weighted(s.accel, 1e-3)) if objective == "wk" else np.asarray(s.accel)
     keep = 1 - w.margin
+    sigmoid = lambda v: 1.0 / (1.0 + np.exp(-v))  # noqa: E731
+    u, F = np.abs(np.asarray(s.voltage)), np.abs(np.asarray(s.force))
+    cert = np.maximum(F / p.force_region, u * EPS / p.ulim)
     return np.array([
         np.mean(a**2),
-        np.mean(relu(np.abs(np.asarray(s.voltage)) / p.ulim - keep) ** 2),
-        np.mean(relu(np.abs(np.asarray(s.force)) / p.force_region - keep) ** 2),
+        np.mean(sigmoid((u / p.ulim - 1) / w.width)),
+        np.mean(sigmoid((cert - 1) / w.width)),
         np.mean(relu(np.abs(np.asarray(s.deflection)) / p.rattle - keep) ** 2),
         np.mean(relu(np.abs(np.asarray(s.tyre_load)) / ((p.ms + p.mu) * p.gravity) - keep) ** 2),
     ])
+
+
+def _numpy_loss(terms, w):
+    """The loss of one scenario from its mean terms, written out again (not penalised())."""
+    keep = 1 - w.share_margin
+    relu = lambda v: max(v, 0.0)  # noqa: E731
+    return (np.sqrt(terms[0]) + w.sat * relu(terms[1] - keep * w.max_saturation) ** 2
+            + w.cert * relu(terms[2] - keep * w.max_cert_violation) ** 2 + w.defl * terms[3] + w.tyre * terms[4])
 
 
 @pytest.mark.parametrize("objective", ["wk", "rms"])
@@ -85,9 +97,7 @@ def test_gradient_matches_central_differences():
     def f(t):
         Xt = {k: np.asarray(X[k]) + t * V[k] for k in X}
         K = np.asarray(coords.gains(Xt))
-        terms = np.array([_numpy_terms(p, K, r, 300, TIGHT, "wk") for r in roads])
-        w = np.array([TIGHT.sat, TIGHT.force, TIGHT.defl, TIGHT.tyre])
-        return float(np.mean(np.sqrt(terms[:, 0]) + terms[:, 1:] @ w))
+        return float(np.mean([_numpy_loss(_numpy_terms(p, K, r, 300, TIGHT, "wk"), TIGHT) for r in roads]))
 
     h = 1e-5
     fd = (f(h) - f(-h)) / (2 * h)
