@@ -101,3 +101,17 @@ def test_gains_file_round_trip(tmp_path):
     np.testing.assert_array_equal(js.load_gains(str(f)), js.load_gains("paper26"))
     with pytest.raises(js.InputError):
         js.load_gains("paper99")
+
+
+def test_rk4_stability_table_equals_the_full_grid_scan():
+    """The coarse-then-fine search of the RK4 stability boundary gives exactly the table of a
+    scan over the whole fine grid (the brute force it replaced)."""
+    from jaxsusp.stepsize import _RSTAR, _THETA, _rk4_amplification, _rk4_ray_limits
+
+    theta, fast = _rk4_ray_limits()
+    r = np.linspace(0.0, 3.0, 30001)[1:]
+    outside = _rk4_amplification(r[None, :], np.exp(1j * theta)[:, None]) > 1.0 + 1e-12
+    first = np.where(outside.any(axis=1), outside.argmax(axis=1), r.size - 1)
+    np.testing.assert_array_equal(fast, r[np.maximum(first - 1, 0)])
+    np.testing.assert_array_equal(theta, _THETA)
+    assert _RSTAR[0] == pytest.approx(2 * np.sqrt(2)) and abs(_RSTAR[-1] - 2.785) < 1e-3  # RK4's real-axis limit
