@@ -79,3 +79,21 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     fig.savefig(buf, format="png", dpi=dpi)
     plt.close(fig)
     return write_atomic(path, buf.getvalue())
+
+
+def prepare_out_dir(path: str | Path, what: str = "--out") -> Path:
+    """Create an output directory, or raise :class:`~jaxsusp.errors.InputError` naming why it
+    cannot be used (a file is there, or it cannot be written): checked before any work."""
+    from .errors import InputError
+
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{what} {out}: exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".jaxsusp-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise InputError(f"{what} {out}: cannot write there ({e.strerror})") from None
+    return out

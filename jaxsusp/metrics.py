@@ -144,7 +144,7 @@ class MetricsObserver(Observer):
 
     def __init__(self, dt: float = DEFAULT_DT):
         self.dt = float(dt)
-        self.wk = _wk_filter(self.dt)
+        self.wk = wk_filter_for(self.dt)
 
     def init(self) -> Accumulator:
         z, zi = jnp.asarray(0.0), jnp.asarray(0)
@@ -222,7 +222,7 @@ class MetricsObserver(Observer):
 
 
 @functools.lru_cache(maxsize=8)
-def _wk_filter(dt: float) -> WkFilter:
+def wk_filter_for(dt: float) -> WkFilter:
     """The W_k filter for ``dt`` as numpy (a matrix exponential: computed once per dt)."""
     return WkFilter(*(np.asarray(m, float) for m in wk_discrete(dt)))
 

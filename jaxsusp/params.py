@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import InputError
-from .parsing import parse_assignments, parse_number  # noqa: F401 (re-exported for callers)
+from .parsing import parse_number
 
 #: Parameters that must be strictly positive (``ct`` may be zero).
 _POSITIVE = ("ms", "mu", "cs", "ks", "kt", "alpha", "gam", "Ps", "As", "tau", "Kc", "ulim")
@@ -119,8 +119,3 @@ def force_limit(p: PlantParams) -> float:
 def static_tyre_load(p: PlantParams):
     """(m_s + m_u)·g [N]: a dynamic tyre load k_t·|z_u − z_r| beyond it lifts the wheel."""
     return (p.ms + p.mu) * p.gravity
-
-
-def parse_finite(text: str, what: str) -> float:
-    """``text`` as a finite float; :class:`InputError` naming ``what`` otherwise."""
-    return parse_number(text, what)

@@ -39,16 +39,27 @@ def parse_number(text, what: str, *, lo: float | None = None, hi: float | None =
     return v
 
 
-def number_type(what: str, **bounds):
-    """An argparse ``type=`` that parses with :func:`parse_number` (errors exit 2, one line)."""
-    return lambda text: parse_number(text, what, **bounds)
+def number_type(what: str, optional: bool = False, **bounds):
+    """An argparse ``type=`` that parses with :func:`parse_number`; with ``optional`` the word
+    ``none`` gives None (a limit switched off).  Errors keep their message (argparse would
+    otherwise replace a ValueError's text with "invalid value") and exit 2 with one line."""
+    import argparse
+
+    def parse(text):
+        if optional and str(text).strip().lower() == "none":
+            return None
+        try:
+            return parse_number(text, what, **bounds)
+        except InputError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    parse.__name__ = what  # argparse names the type in some messages
+    return parse
 
 
 def optional_number_type(what: str, **bounds):
-    """Like :func:`number_type`, but the word ``none`` gives None (a limit switched off)."""
-    def parse(text):
-        return None if str(text).strip().lower() == "none" else parse_number(text, what, **bounds)
-    return parse
+    """:func:`number_type` with ``none`` allowed."""
+    return number_type(what, optional=True, **bounds)
 
 
 def parse_assignments(items, what: str = "--set", numeric: bool = True) -> dict:

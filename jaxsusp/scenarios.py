@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .metrics import DEFAULT_DT, METRIC_NAMES, Metrics, flagged_metrics
+from .metrics import DEFAULT_DT, Metrics, flagged_metrics
 from .params import PARAM_NAMES, plant_params, stack_params
 from .parsing import parse_number
 from .roads import RoadSpec, parse_road_spec, stack_roads
@@ -192,8 +192,3 @@ def simulate_scenarios(sset: ScenarioSet, K, eps=1.0, dt: float = DEFAULT_DT,
         for f, arr in zip(out, m):
             f[idx] = np.asarray(arr)
     return Metrics(*out)
-
-
-def metric_table(m: Metrics, index: int) -> dict[str, np.ndarray]:
-    """{metric: (S,) array} of member ``index`` of :func:`simulate_scenarios`' result."""
-    return {name: np.asarray(getattr(m, name))[:, index] for name in (*METRIC_NAMES, "valid", "flags")}

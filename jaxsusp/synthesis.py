@@ -318,12 +318,18 @@ class CertifyProblem:
 
         eps, rho = check_eps_rho(eps, rho)
         K = gains_array(list(np.ravel(K1)), list(np.ravel(K2)))
+        if np.max(np.abs(K)) > MAX_GAIN:  # cvxpy fails with "NaN or Inf" on its scaled data
+            raise InputError(f"gains up to {np.max(np.abs(K)):.3g} are beyond what can be certified "
+                             f"(|K| <= {MAX_GAIN:g} in SI units)")
         E, t0 = self.engine, time.perf_counter()
         s = E.solve(E.problem("min_gamma"), LMIPoint(eps, rho, K=K), solver, check_hinf=True)
         return DesignResult(eps=eps, rho=rho, outcome=s.status, K=K, criterion="certify",
                             solve_time=time.perf_counter() - t0, reason="; ".join(s.notes),
                             force_region=E.force_region, **_certificate(s))
 
+
+#: Largest gain entry certify accepts [V per SI state unit]; paper27's largest is 1.7e5.
+MAX_GAIN = 1e12
 
 _CACHE: dict = {}
 

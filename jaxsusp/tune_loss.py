@@ -35,7 +35,7 @@ from .comfort import WkFilter, wk_step
 from .controllers import FuzzyPDC
 from .dynamics import Sample
 from .errors import InputError
-from .metrics import DEFAULT_DT, Observer, _wk_filter, check_horizon
+from .metrics import DEFAULT_DT, Observer, wk_filter_for, check_horizon
 from .params import static_tyre_load, stack_params
 from .roads import stack_roads
 from .rollout import rollout
@@ -102,7 +102,7 @@ class LossObserver(Observer):
     wk: WkFilter
 
     def __init__(self, weights: Weights, objective: str = "wk", dt: float = DEFAULT_DT):
-        self.weights, self.objective, self.wk = weights, objective, _wk_filter(float(dt))
+        self.weights, self.objective, self.wk = weights, objective, wk_filter_for(float(dt))
 
     def init(self):
         return jnp.zeros(np.shape(self.wk.Ad)[0]), jnp.zeros(len(TERMS))

@@ -16,6 +16,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from jaxsusp.errors import InputError
+from jaxsusp.io import prepare_out_dir
 from jaxsusp.parsing import number_type, optional_number_type, parse_assignments
 
 DEFAULT_OUT = "results/search"
@@ -103,20 +104,6 @@ def _config(args):
     ).check()
 
 
-def check_out_dir(out: Path, what: str = "--out") -> Path:
-    """Refuse an output path that is a file or cannot be written, before any work."""
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{what} {out}: exists and is not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".jaxsusp-write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise InputError(f"{what} {out}: cannot write there ({e.strerror})") from None
-    return out
-
-
 def versions() -> dict:
     out = {"python": platform.python_version()}
     for name in PACKAGES:
@@ -164,7 +151,7 @@ def run_search_cmd(args: argparse.Namespace) -> int:
         cfg.generations = total = args.generations or saved
     elif not args.overwrite and (out / "checkpoint.pkl").exists():
         raise InputError(f"{out} already holds a run: use --resume {out}, --overwrite or another --out")
-    check_out_dir(out)
+    prepare_out_dir(out)
     started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     bar = _progress_bar(total * cfg.population, start * cfg.population, "search")
 
@@ -248,7 +235,7 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
     if args.delta is not None:
         options["delta"] = args.delta
     pareto = read_pareto_csv(args.search) if args.search else None
-    out = check_out_dir(Path(args.out))
+    out = prepare_out_dir(Path(args.out))
     bar = _progress_bar(len(eps) * len(log_rho), 0, "grid")
     with SolvePool(args.executor, args.workers, args.scheduler, args.time_limit,
                    warm_module="jaxsusp.synthesis") as pool:

@@ -136,3 +136,30 @@ def test_plot_path_checked_before_work(tmp_path, capsys, target):
     assert main(["simulate", "--duration", "0.1", "--plot", str(path)]) == 2
     assert f.read_text() == "keep"
     assert capsys.readouterr().err.count("\n") == 1
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "--road", "iso-C", "--seed", "-1"], ["simulate", "--road", "iso-C:-1"],
+    ["simulate", "--road", "bump:0"], ["simulate", "--road", "iso-C@"], ["simulate", "--duration", "inf"],
+    ["design", "--eps", "0.5", "--rho", "1e-5", "--delta", "1e308"], ["design", "--eps", "x", "--rho", "1"],
+    ["search", "--seed", "-1"], ["search", "--synth", "foo=1"], ["search", "--population", "100000"],
+    ["search", "--workers", "0"], ["search", "--executor", "foo"], ["grid", "--n-eps", "100000"],
+    ["tune", "--from", "paper24", "--eps", "0.5", "--rho", "1e-5", "--roads", "iso-C:-1"],
+])
+def test_bad_input_one_line_exit_2_before_work(argv, capsys, tmp_path):
+    """Each answered with exit 2 and one line naming the problem, no traceback, no progress bar."""
+    from jaxsusp.cli import main
+
+    assert main([*argv, *(["--out", str(tmp_path / "o")] if argv[0] in ("search", "grid") else [])]) == 2
+    cap = capsys.readouterr()
+    assert cap.err.count("\n") == 1 and cap.err.startswith("jaxsusp: error:") and "Traceback" not in cap.err
+    assert not (tmp_path / "o").exists()
+
+
+def test_certify_refuses_gains_too_large_to_certify(tmp_path, capsys):
+    from jaxsusp.cli import main
+
+    f = tmp_path / "g.json"
+    f.write_text(json.dumps({"K1": [1e308] * 6, "K2": [1.0] * 6}))
+    assert main(["certify", "--gains", str(f), "--eps", "0.5", "--rho", "1e-5"]) == 2
+    assert "beyond what can be certified" in capsys.readouterr().err

@@ -8,7 +8,7 @@ result (exit 0); bad input exits 2.
 
 from __future__ import annotations
 
-from .design import _number
+from ..parsing import number_type
 
 #: Keys of the design JSON that certify repeats.
 _KEYS = ("eps", "rho", "status", "solver", "solver_status", "solve_time", "reason", "margins",
@@ -18,8 +18,8 @@ _KEYS = ("eps", "rho", "status", "solver", "solver_status", "solve_time", "reaso
 def register(subparsers) -> None:
     ps = subparsers.add_parser("certify", help="certify fixed gains against LMIs (19), (23)")
     ps.add_argument("--gains", required=True, help="paper24|paper26|paper27 or a gains file")
-    ps.add_argument("--eps", required=True, help="saturation sector, in (0, 1)")
-    ps.add_argument("--rho", required=True, help="ellipsoid level rho_p > 0")
+    ps.add_argument("--eps", required=True, type=number_type("--eps"), help="saturation sector, in (0, 1)")
+    ps.add_argument("--rho", required=True, type=number_type("--rho"), help="ellipsoid level rho_p > 0")
     ps.add_argument("--solver", default="auto", choices=["auto", "clarabel", "scs"])
     ps.add_argument("--json", action="store_true", help="one JSON object on stdout")
     ps.set_defaults(func=run)
@@ -30,7 +30,7 @@ def run(args) -> int:
     from ..controllers import load_gains
     from ..synthesis import certify, check_eps_rho
 
-    eps, rho = check_eps_rho(_number("eps")(args.eps), _number("rho")(args.rho))
+    eps, rho = check_eps_rho(args.eps, args.rho)
     K = load_gains(args.gains)
     r = certify(K[0], K[1], eps, rho, solver=args.solver)
     d = r.as_dict()

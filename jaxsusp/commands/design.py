@@ -10,21 +10,21 @@ the JSON is also a valid gains file when feasible.  An infeasible (ε, ρ_p) is 
 from __future__ import annotations
 
 
-def _number(name: str):
-    from ..params import parse_finite
+from ..parsing import number_type
 
-    return lambda text: parse_finite(text, f"--{name}")
+#: Largest stage-2 budget accepted: γ ≤ 101·γ* is already no budget; 1e308 made Clarabel panic.
+MAX_DELTA = 100.0
 
 
 def register(subparsers) -> None:
     from ..synthesis import CRITERIA, DEFAULT_CRITERION, DEFAULT_DELTA
 
     ps = subparsers.add_parser("design", help="fuzzy H-infinity design by LMIs (19), (23)")
-    ps.add_argument("--eps", required=True, help="saturation sector, in (0, 1)")
-    ps.add_argument("--rho", required=True, help="ellipsoid level rho_p > 0")
+    ps.add_argument("--eps", required=True, type=number_type("--eps"), help="saturation sector, in (0, 1)")
+    ps.add_argument("--rho", required=True, type=number_type("--rho"), help="ellipsoid level rho_p > 0")
     ps.add_argument("--criterion", default=DEFAULT_CRITERION,
                     choices=["min_gamma", *CRITERIA], help="stage-2 selection criterion")
-    ps.add_argument("--delta", type=str, default=str(DEFAULT_DELTA),
+    ps.add_argument("--delta", type=number_type("--delta", lo=0.0, hi=MAX_DELTA), default=DEFAULT_DELTA,
                     help="stage-2 budget: gamma <= (1+delta) gamma*")
     ps.add_argument("--solver", default="auto", choices=["auto", "clarabel", "scs"])
     ps.add_argument("--ellipsoid-in-region", action="store_true",
@@ -38,8 +38,8 @@ def run(args) -> int:
     from ..cli import emit
     from ..synthesis import check_eps_rho, design
 
-    eps, rho = check_eps_rho(_number("eps")(args.eps), _number("rho")(args.rho))
-    r = design(eps, rho, criterion=args.criterion, delta=_number("delta")(args.delta),
+    eps, rho = check_eps_rho(args.eps, args.rho)
+    r = design(eps, rho, criterion=args.criterion, delta=args.delta,
                solver=args.solver, ellipsoid_in_region=args.ellipsoid_in_region)
     emit(r.as_dict(), args.json, text=str(r))
     return 0

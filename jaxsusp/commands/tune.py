@@ -57,23 +57,6 @@ def register(subparsers) -> None:
     ps.set_defaults(func=run)
 
 
-def prepare_out_dir(path: str | Path) -> Path:
-    """Create the output directory, or raise InputError naming why it cannot be used."""
-    from ..errors import InputError
-
-    out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: exists and is not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".jaxsusp-write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise InputError(f"--out {out}: cannot write there ({e.strerror})") from None
-    return out
-
-
 def scenario_rows(K_before, K_after, eps, sets) -> list[dict]:
     """Rows {set, scenario, <metric>_before, <metric>_after} on each named scenario set."""
     import numpy as np
@@ -138,7 +121,7 @@ def run(args) -> int:
 
     from ..cli import emit
     from ..controllers import format_gains, gains_json, load_gains
-    from ..io import nan_to_none, write_csv, write_json
+    from ..io import nan_to_none, prepare_out_dir, write_csv, write_json
     from ..params import plant_params
     from ..roads import paper_road
     from ..scenarios import load_scenarios
