@@ -1,15 +1,18 @@
 """Run-directory files, each written atomically (write to a temporary file, fsync, rename).
 
-A run directory holds ``checkpoint.pkl`` (the GA's complete state after the last finished
-generation: the pickled pymoo algorithm with its random generator, every record, the
-configuration), ``designs.csv`` (every evaluation), ``best.json``, ``metadata.json`` and the
-Pareto plot.  A crash at any moment leaves the previous complete version of each file.
+A run directory holds ``checkpoint.json`` (the GA's complete state after the last finished
+generation, as data: the configuration, every record, and the NSGA-II state — population
+genes, objectives, constraints, ranks and crowding, the generation and evaluation counters
+and the random generator's state), ``designs.csv`` (every evaluation), ``best.json``,
+``validation.*``, ``metadata.json`` and the Pareto plot.  A crash at any moment leaves the
+previous complete version of each file.  Opening a checkpoint runs no code (it is JSON), and
+its format is versioned, so that a library upgrade cannot strand a run silently.
 """
 
 from __future__ import annotations
 
+import json
 import math
-import pickle
 from pathlib import Path
 
 import numpy as np
@@ -17,29 +20,57 @@ import numpy as np
 from jaxsusp.errors import InputError
 from jaxsusp.io import nan_to_none, write_atomic, write_csv, write_json  # noqa: F401 (re-exported)
 
-CHECKPOINT = "checkpoint.pkl"
-CHECKPOINT_VERSION = 1
+CHECKPOINT = "checkpoint.json"
+CHECKPOINT_VERSION = 2
+_KEYS = ("version", "config", "records", "generation", "algorithm")
+
+
+def _plain(v):
+    """JSON-ready copy: arrays to lists, numpy scalars to Python (NaN/inf kept: Python's json
+    writes and reads them back exactly)."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
 
 
 def save_checkpoint(run_dir: str | Path, state: dict) -> Path:
-    """Pickle ``state`` (a dict) as the run's checkpoint, atomically."""
-    payload = {"version": CHECKPOINT_VERSION, **state}
-    return write_atomic(Path(run_dir) / CHECKPOINT, pickle.dumps(payload, protocol=pickle.HIGHEST_PROTOCOL))
+    """Write ``state`` (config, records, generation, algorithm: all data) atomically."""
+    payload = {"version": CHECKPOINT_VERSION, **_plain(state)}
+    return write_atomic(Path(run_dir) / CHECKPOINT, json.dumps(payload) + "\n")
 
 
 def load_checkpoint(run_dir: str | Path) -> dict:
-    """The state saved by :func:`save_checkpoint`; :class:`InputError` if there is none."""
+    """The state saved by :func:`save_checkpoint`; :class:`InputError` (one line, the folder
+    untouched) if there is none, it is corrupted, or its format version is unknown."""
     path = Path(run_dir) / CHECKPOINT
     if not Path(run_dir).is_dir():
         raise InputError(f"--resume {run_dir}: no such directory")
     if not path.is_file():
         raise InputError(f"--resume {run_dir}: no {CHECKPOINT} in it (nothing to resume)")
     try:
-        state = pickle.loads(path.read_bytes())
-    except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad checkpoint
+        state = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
         raise InputError(f"--resume {run_dir}: {CHECKPOINT} cannot be read ({type(e).__name__}: {e})") from None
     if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
-        raise InputError(f"--resume {run_dir}: {CHECKPOINT} has an unknown format")
+        got = state.get("version") if isinstance(state, dict) else None
+        raise InputError(f"--resume {run_dir}: {CHECKPOINT} has format version {got!r}, "
+                         f"this jaxsusp reads version {CHECKPOINT_VERSION}")
+    missing = [k for k in _KEYS if k not in state]
+    gen = state.get("generation")
+    if missing or isinstance(gen, bool) or not isinstance(gen, int) or gen < 0 \
+            or not isinstance(state.get("records"), list) or not isinstance(state.get("algorithm"), dict) \
+            or not isinstance(state.get("config"), dict) or not isinstance(state["config"].get("generations"), int):
+        raise InputError(f"--resume {run_dir}: {CHECKPOINT} is incomplete or corrupted"
+                         + (f" (missing {', '.join(missing)})" if missing else ""))
+    for r in state["records"]:
+        if r.get("K") is not None:
+            r["K"] = np.asarray(r["K"], dtype=float)
     return state
 
 

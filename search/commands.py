@@ -149,7 +149,7 @@ def run_search_cmd(args: argparse.Namespace) -> int:
             raise InputError(f"--generations {args.generations} is fewer than the run's own {saved}: "
                              "a resumed run can only be extended")
         cfg.generations = total = args.generations or saved
-    elif not args.overwrite and (out / "checkpoint.pkl").exists():
+    elif not args.overwrite and (out / "checkpoint.json").exists():
         raise InputError(f"{out} already holds a run: use --resume {out}, --overwrite or another --out")
     prepare_out_dir(out)
     started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")

@@ -10,8 +10,9 @@ each on every scenario) go to pymoo as inequality constraints, so NSGA-II's cons
 domination ranks designs that miss them after every one that meets them.
 
 We own the loop (ask → evaluate the whole generation → tell → checkpoint), so that one
-generation is one batched simulation, and the checkpoint — the pickled algorithm with its
-``numpy.random.Generator`` — lets ``resume`` reproduce an uninterrupted run exactly.
+generation is one batched simulation, and the checkpoint — the NSGA-II state as data
+(:func:`algorithm_state`, :func:`restore_algorithm`), with its ``numpy.random.Generator``
+state — lets ``resume`` reproduce an uninterrupted run exactly.
 """
 
 from __future__ import annotations
@@ -169,8 +170,44 @@ class SearchResult:
         return pareto_set(self.records, self.config.objectives)
 
 
+#: What NSGA-II keeps of each survivor between generations (pymoo's ``Individual``).
+_INDIVIDUAL = ("X", "F", "G", "H", "CV")
+
+
+def algorithm_state(algo: NSGA2) -> dict:
+    """NSGA-II after ``tell`` as plain data: the survivors and the counters and generator."""
+    pop = [{**{k: getattr(ind, k).tolist() for k in _INDIVIDUAL}, "evaluated": sorted(ind.evaluated),
+            "data": {k: (v.item() if isinstance(v, np.generic) else v) for k, v in ind.data.items()}}
+           for ind in algo.pop]
+    return {"n_iter": int(algo.n_iter), "n_eval": int(algo.evaluator.n_eval),
+            "rng": algo.random_state.bit_generator.state, "pop": pop}
+
+
+def restore_algorithm(cfg: "SearchConfig", state: dict) -> NSGA2:
+    """The NSGA-II that :func:`algorithm_state` described, ready for its next ``ask``."""
+    from pymoo.core.individual import Individual
+    from pymoo.core.population import Population
+
+    algo = make_algorithm(cfg)
+    try:
+        inds = []
+        for d in state["pop"]:
+            ind = Individual(**{k: np.asarray(d[k], dtype=float) for k in _INDIVIDUAL})
+            ind.evaluated = set(d["evaluated"])
+            ind.data.update(d["data"])
+            inds.append(ind)
+        algo.pop = Population.create(*inds)
+        algo.n_iter, algo.evaluator.n_eval = int(state["n_iter"]), int(state["n_eval"])
+        algo.random_state.bit_generator.state = state["rng"]
+    except (KeyError, TypeError, ValueError) as e:
+        raise InputError(f"the checkpoint's algorithm state is corrupted ({type(e).__name__}: {e})") from None
+    algo.is_initialized = True
+    algo._set_optimum()
+    return algo
+
+
 def _state(cfg, algo, records, gen) -> dict:
-    return {"config": asdict(cfg), "algorithm": algo, "records": records, "generation": gen}
+    return {"config": asdict(cfg), "algorithm": algorithm_state(algo), "records": records, "generation": gen}
 
 
 def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: SolvePool | None = None,
@@ -192,8 +229,13 @@ def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: Solve
         state = load_checkpoint(out_dir)
         saved = dict(state["config"])
         saved["generations"] = max(int(saved["generations"]), int(cfg.generations))
-        cfg = SearchConfig.from_dict(saved).check()
-        algo, records, gen = state["algorithm"], list(state["records"]), int(state["generation"])
+        try:
+            cfg = SearchConfig.from_dict(saved).check()
+        except (KeyError, TypeError) as e:
+            raise InputError(f"--resume {out_dir}: the checkpoint's configuration is not this version's "
+                             f"({type(e).__name__}: {e})") from None
+        algo = restore_algorithm(cfg, state["algorithm"])
+        records, gen = list(state["records"]), int(state["generation"])
     else:
         cfg.check()
         algo, records, gen = make_algorithm(cfg), [], 0

@@ -160,7 +160,7 @@ def test_cli_input_errors(tmp_path, capsys):
     from jaxsusp.cli import main
 
     assert main(["search", "--resume", str(tmp_path)]) == 2
-    assert "no checkpoint.pkl" in capsys.readouterr().err
+    assert "no checkpoint.json" in capsys.readouterr().err
     assert main(["search", "--population", "0"]) == 2
     assert main(["search", "--scenarios", "moon"]) == 2
     assert main(["search", "--eps-range", "0.5", "1.5"]) == 2
@@ -205,7 +205,7 @@ def test_cli_search_end_to_end_with_the_real_synthesis(tmp_path, capsys):
     assert main(argv) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["evaluations"] == 4 and isinstance(res["pareto"], list)
-    for name in ("designs.csv", "checkpoint.pkl", "metadata.json", "pareto.png", "validation.md",
+    for name in ("designs.csv", "checkpoint.json", "metadata.json", "pareto.png", "validation.md",
                  "validation.json"):
         assert (out / name).is_file(), name
     if res["best"] is not None:
@@ -215,3 +215,30 @@ def test_cli_search_end_to_end_with_the_real_synthesis(tmp_path, capsys):
     meta = json.loads((out / "metadata.json").read_text())
     assert meta["seed"] == 0 and meta["versions"]["pymoo"]
     assert main(argv) == 2  # the directory holds a run now
+
+
+@pytest.mark.parametrize("content", ["{not json", '{"version": 1}', '{"version": 2, "config": {}, "records": [], "generation": "x", "algorithm": {}}',
+                                     '{"version": 2, "config": {}, "records": [], "generation": 1, "algorithm": {"pop": 3}}'])
+def test_bad_checkpoint_is_refused_and_left_as_it_was(tmp_path, capsys, content):
+    from jaxsusp.cli import main
+
+    (tmp_path / "checkpoint.json").write_text(content)
+    before = sorted((p.name, p.read_bytes()) for p in tmp_path.iterdir())
+    assert main(["search", "--resume", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert sorted((p.name, p.read_bytes()) for p in tmp_path.iterdir()) == before
+
+
+def test_checkpoint_is_data_and_resume_keeps_the_runs_own_length(pool, uninterrupted, tmp_path):
+    """The checkpoint is plain JSON (no code to run when opened); a run resumed without
+    --generations stops at its own count."""
+    import json
+
+    cfg = {**CFG, "generations": 2}
+    run_search(SearchConfig(**cfg), tmp_path, pool=pool, synth=fake_synth, stop_after=1)
+    state = json.loads((tmp_path / "checkpoint.json").read_text())
+    assert state["version"] == 2 and state["generation"] == 1 and len(state["algorithm"]["pop"]) == 6
+    resumed = run_search(SearchConfig(**{**cfg, "generations": 1}), tmp_path, pool=pool, synth=fake_synth, resume=True)
+    assert resumed.generations_done == 2
+    assert _key(resumed.records) == _key(uninterrupted[0].records[:12])
