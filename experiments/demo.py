@@ -45,8 +45,9 @@ def main(argv=None) -> int:
     scope = c.as_dict()
     print(f"best.json: eps={best['eps']:.4g} rho={best['rho']:.3g} delta={best['delta']:.3g} "
           f"gamma={best['gamma']:.4g} (certify again: certified={c.feasible}, gamma={c.gamma:.4g})")
+    energy = scope.get("guaranteed_road_energy")
     print(f"  certificate scope: invariance guaranteed for road energy ||w||^2 <= rho/gamma^2 = "
-          f"{scope.get('guaranteed_road_energy'):.3g} m^2/s (road (25) carries 0.144 in 5 s); "
+          f"{'n/a' if energy is None else f'{energy:.3g}'} m^2/s (road (25) carries 0.144 in 5 s); "
           f"ellipsoid inside the T-S region: {scope.get('ellipsoid_in_ts_region')}. On the roads "
           "above, validity is measured per run (certificate-validity column).")
     p, road = js.plant_params(), js.paper_road()

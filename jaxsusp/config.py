@@ -47,9 +47,16 @@ def configure(x64: bool = True, host_devices: int | None = None) -> dict:
     first array is created); afterwards a differing request warns and changes nothing.
     Idempotent.  On a GPU the device count is the GPUs' and this flag is inert.
     """
-    n = host_devices or int(os.environ.get("JAXSUSP_HOST_DEVICES") or len(os.sched_getaffinity(0)))
-    if n < 1:
-        raise ConfigurationError(f"host_devices must be >= 1, got {n}")
+    if host_devices is None:
+        env = os.environ.get("JAXSUSP_HOST_DEVICES")
+        try:
+            n = int(env) if env else len(os.sched_getaffinity(0))
+        except ValueError:
+            raise ConfigurationError(f"JAXSUSP_HOST_DEVICES must be an integer, got {env!r}") from None
+    else:
+        n = host_devices
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigurationError(f"host devices must be an integer >= 1, got {n!r}")
     flags = os.environ.get("XLA_FLAGS", "")
     if not _backend_started():
         if _FLAG not in flags:

@@ -185,8 +185,12 @@ def gains_sector(spec: str) -> float:
     try:
         eps = json.loads(Path(spec).read_text()).get("eps")
     except (OSError, ValueError, AttributeError):
+        return 1.0  # load_gains reports an unreadable file
+    if eps is None:
         return 1.0
-    return float(eps) if isinstance(eps, (int, float)) and 0.0 < eps < 1.0 else 1.0
+    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 < eps < 1.0:
+        raise InputError(f"gains file {spec}: eps must be a number in (0, 1), got {eps!r}")
+    return float(eps)
 
 
 def make_controller(kind: str, gains: str | np.ndarray | None = None):

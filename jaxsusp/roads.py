@@ -49,8 +49,7 @@ def road_input(road: Road, t) -> tuple[Float[Array, ""], Float[Array, ""]]:
     on = (s >= 0.0) & (s <= 1.0)
     half = 0.5 * road.bump_height
     zr = zr + jnp.where(on, half * (1.0 - jnp.cos(2.0 * jnp.pi * s)), 0.0)
-    w = w + jnp.where(on, half * 2.0 * jnp.pi / road.bump_duration * jnp.sin(2.0 * jnp.pi * s), 0.0)
-    return zr, w
+    return zr, w + bump_velocity(road, t)
 
 
 def bump_velocity(road: Road, t):
@@ -226,9 +225,10 @@ def parse_road(spec: str, seed: int = 0, speed: float | None = None) -> Road:
     return parse_road_spec(spec, seed, speed).build()
 
 
-def make_road(name: str, seed: int = 0, speed: float = 20.0) -> Road:
-    """Road by CLI name (same grammar as :func:`parse_road`; ``speed`` applies to ISO roads)."""
-    return parse_road_spec(name, seed, None if str(name).startswith("bump") else speed).build()
+def make_road(name: str, seed: int = 0, speed: float | None = None) -> Road:
+    """Road by CLI name (same grammar as :func:`parse_road`; ``speed`` for a road that names
+    none, else each kind's default: ISO 20 m/s, bump 10 m/s)."""
+    return parse_road_spec(name, seed, speed).build()
 
 
 def stack_roads(roads: list[Road]) -> Road:

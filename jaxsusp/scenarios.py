@@ -85,8 +85,9 @@ class ScenarioSet:
         return f"ScenarioSet({self.name!r}, {len(self)} scenarios: {', '.join(self.names)})"
 
 
-def scenario(road: str, duration: float = 5.0, label: str = "", **plant) -> Scenario:
+def scenario(road: str, duration: float = 5.0, label: str = "", plant: dict | None = None, **overrides) -> Scenario:
     """A validated :class:`Scenario` from a road spec, a horizon [s] and plant overrides."""
+    plant = {**(plant or {}), **overrides}
     spec = parse_road_spec(road)
     d = parse_number(duration, f"duration of scenario {road!r}", positive=True, hi=MAX_DURATION)
     unknown = sorted(set(plant) - set(PARAM_NAMES))
@@ -132,7 +133,7 @@ PRESET_SETS: dict[str, tuple[tuple, ...]] = {
 def preset(name: str) -> ScenarioSet:
     if name not in PRESET_SETS:
         raise InputError(f"unknown scenario set {name!r}: use {', '.join(PRESET_SETS)} or a JSON/TOML file")
-    return ScenarioSet(name, tuple(scenario(r, d, **pl) for r, d, pl in PRESET_SETS[name]))
+    return ScenarioSet(name, tuple(scenario(r, d, plant=pl) for r, d, pl in PRESET_SETS[name]))
 
 
 def load_scenarios(spec: str) -> ScenarioSet:
@@ -150,8 +151,10 @@ def load_scenarios(spec: str) -> ScenarioSet:
         raise InputError(f"scenario file {spec} cannot be read: {e.strerror}") from None
     try:
         if path.suffix.lower() == ".toml":
-            import tomllib
-
+            try:
+                import tomllib
+            except ModuleNotFoundError:  # Python 3.10
+                raise InputError("TOML scenario files need Python 3.11 or later; use JSON") from None
             data = tomllib.loads(text.decode())
         else:
             data = json.loads(text)
@@ -169,7 +172,7 @@ def load_scenarios(spec: str) -> ScenarioSet:
         plant = s.get("plant", {})
         if not isinstance(plant, dict):
             raise InputError(f"scenario file {spec}: entry {i} 'plant' must be an object")
-        out.append(scenario(str(s["road"]), s.get("duration", 5.0), str(s.get("label", "")), **plant))
+        out.append(scenario(str(s["road"]), s.get("duration", 5.0), str(s.get("label", "")), plant=plant))
     return ScenarioSet(str(data.get("name", path.stem)), tuple(out))
 
 

@@ -32,9 +32,7 @@ from .config import require_x64
 from .errors import InputError
 from .metrics import DEFAULT_DT
 from .params import PlantParams, plant_params, stack_params
-from .parsing import parse_number
-from .roads import parse_road_spec
-from .scenarios import Scenario, ScenarioSet, load_scenarios
+from .scenarios import ScenarioSet, load_scenarios, scenario
 from .simulate import batch_substeps
 from .lmi import GAMMA_MARGIN
 from .synthesis import certify, check_eps_rho
@@ -50,10 +48,9 @@ def roads_scenarios(spec: str, duration: float = 5.0, p: PlantParams | None = No
     items = [s.strip() for s in str(spec).split(",") if s.strip()]
     if not items:
         raise InputError("the road set is empty")
-    d = float(parse_number(duration, "duration", positive=True))
-    over = () if p is None else tuple(sorted(
-        (k, float(getattr(p, k))) for k in p.names if float(getattr(p, k)) != float(getattr(PlantParams(), k))))
-    return ScenarioSet("roads", tuple(Scenario(parse_road_spec(r), d, over) for r in items))
+    over = {} if p is None else {k: float(getattr(p, k)) for k in p.names
+                                 if float(getattr(p, k)) != float(getattr(PlantParams(), k))}
+    return ScenarioSet("roads", tuple(scenario(r, duration, plant=over) for r in items))
 
 
 @dataclass(frozen=True)

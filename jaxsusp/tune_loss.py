@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import partial
 
 import equinox as eqx
 import jax
@@ -36,7 +35,7 @@ from .controllers import FuzzyPDC
 from .dynamics import Sample
 from .errors import InputError
 from .metrics import DEFAULT_DT, Observer, wk_filter_for, check_horizon
-from .params import static_tyre_load, stack_params
+from .params import stack_params
 from .roads import stack_roads
 from .rollout import rollout
 from .solvers import RK4
@@ -189,7 +188,6 @@ class Objective:
             blocks.append(b)
         self.groups, self.n_steps, self.blocks = tuple(groups), tuple(n_steps), tuple(blocks)
         self._inverse = np.argsort(order)  # group order → the set's order
-        self.plants = stack_params([sc.params() for sc in scenarios])
 
     def value_and_grad(self, X, substeps: int):
         """((loss, objective per scenario (S,) [m/s²]), grads like X)."""

@@ -13,13 +13,13 @@ import numpy as np
 from jaxsusp.controllers import PRESETS, Passive, Skyhook, load_gains
 from jaxsusp.params import static_tyre_load
 
-from .evaluate import MEAN_METRICS, EvalSetup, Envelope, passive_contact
+from .evaluate import MEAN_METRICS, EvalSetup, Envelope
 
 PER_SCENARIO = ("wk_rms_accel", "rms_accel", "rms_tyre_ratio", "saturation_fraction", "cert_violation",
                 "max_force", "max_deflection", "peak_tyre_load", "road_energy", "valid")
 
 
-def _summary(m, j: int, sset, envelope: Envelope, contact) -> dict:
+def _summary(m, j: int, sset, envelope: Envelope) -> dict:
     """Summary of member ``j`` of metrics ``m`` (arrays (S, N)) on scenario set ``sset``."""
     out = {k: float(np.mean(np.asarray(getattr(m, k))[:, j])) for k in MEAN_METRICS}
     per = {}
@@ -34,7 +34,7 @@ def _summary(m, j: int, sset, envelope: Envelope, contact) -> dict:
             fails.append("saturation")
         if envelope.min_cert_validity is not None and row["cert_violation"] > 1 - envelope.min_cert_validity:
             fails.append("certificate validity")
-        if envelope.tyre_contact and contact[s] and row["peak_tyre_load"] > float(static_tyre_load(p)):
+        if envelope.tyre_contact and row["peak_tyre_load"] > float(static_tyre_load(p)):
             fails.append("tyre contact")
         if envelope.travel and row["max_deflection"] > float(p.rattle):
             fails.append("travel")
@@ -57,7 +57,7 @@ def ideal_force_summary(ctrl, setup: EvalSetup) -> dict:
     sset = setup.scenario_set()
     runs = [simulate(sc.params(), ctrl, sc.road.build(), sc.duration, setup.dt)[0] for sc in sset]
     m = Metrics(*(np.array([[float(getattr(r, f))] for r in runs]) for f in Metrics._fields))
-    return _summary(m, 0, sset, setup.envelope, passive_contact(setup.scenarios, setup.dt))
+    return _summary(m, 0, sset, setup.envelope)
 
 
 def gains_summaries(K: np.ndarray, eps: np.ndarray, setup: EvalSetup) -> list[dict]:
@@ -66,8 +66,7 @@ def gains_summaries(K: np.ndarray, eps: np.ndarray, setup: EvalSetup) -> list[di
 
     sset = setup.scenario_set()
     m = simulate_scenarios(sset, K, eps=eps, dt=setup.dt, stiff="implicit")
-    contact = passive_contact(setup.scenarios, setup.dt)
-    return [_summary(m, j, sset, setup.envelope, contact) for j in range(len(K))]
+    return [_summary(m, j, sset, setup.envelope) for j in range(len(K))]
 
 
 def baseline_summaries(setup: EvalSetup, presets=("paper24",)) -> dict[str, dict]:

@@ -58,7 +58,7 @@ class Envelope:
 
     max_saturation: float | None = 0.01  #: share of time with |u| > u_lim
     min_cert_validity: float | None = 0.99  #: share of time with |F_a| ≤ 800 N and |u| ≤ u_lim/ε
-    tyre_contact: bool = True  #: peak k_t·|x2| ≤ static load wherever passive keeps contact
+    tyre_contact: bool = True  #: peak k_t·|x2| ≤ static load (a lift-off is also invalid physics)
     travel: bool = True  #: max |z_s − z_u| ≤ the plant's rattle space
     max_force: float | None = None  #: max |F_a| [N]
 
@@ -89,19 +89,6 @@ def _scenario_set(spec: str):
     from jaxsusp.scenarios import load_scenarios
 
     return load_scenarios(spec)
-
-
-@functools.lru_cache(maxsize=16)
-def passive_contact(spec: str, dt: float = 1e-3) -> tuple[bool, ...]:
-    """Per scenario: does the passive car keep its tyre on the road (peak load ≤ static)?"""
-    from jaxsusp.controllers import Passive
-    from jaxsusp.simulate import simulate
-
-    out = []
-    for sc in _scenario_set(spec):
-        m, _ = simulate(sc.params(), Passive(), sc.road.build(), sc.duration, dt)
-        out.append(bool(float(m.peak_tyre_load) <= float(static_tyre_load(sc.params()))))
-    return tuple(out)
 
 
 #: Options of :func:`synthesize` a search may set (``--synth NAME=VALUE``), with their parsers.
@@ -192,7 +179,7 @@ def _record_from_solve(point, solved) -> dict:
     return rec
 
 
-def _constraint_values(m, j: int, sset, setup: EvalSetup, contact) -> tuple[np.ndarray, list[str]]:
+def _constraint_values(m, j: int, sset, setup: EvalSetup, static, rattle) -> tuple[np.ndarray, list[str]]:
     """Per constraint: the worst value over scenarios as g ≤ 0 (pymoo), and which scenario."""
     env = setup.envelope
     rows, where = [], []
@@ -208,12 +195,8 @@ def _constraint_values(m, j: int, sset, setup: EvalSetup, contact) -> tuple[np.n
     if env.min_cert_validity is not None:
         worst(m.cert_violation[:, j] - (1.0 - env.min_cert_validity))
     if env.tyre_contact:
-        static = np.array([float(static_tyre_load(sc.params())) for sc in sset])
-        ratio = m.peak_tyre_load[:, j] / static - 1.0
-        # waived where passive itself lifts the wheel (-1: "met"), never -inf
-        worst(np.where(np.asarray(contact), ratio, -1.0))
+        worst(m.peak_tyre_load[:, j] / static - 1.0)
     if env.travel:
-        rattle = np.array([float(sc.params().rattle) for sc in sset])
         worst(m.max_deflection[:, j] / rattle - 1.0)
     if env.max_force is not None:
         worst((m.max_force[:, j] - env.max_force) / env.max_force)
@@ -243,7 +226,9 @@ def simulate_records(records: list[dict], setup: EvalSetup) -> None:
     eps = np.array([records[i]["eps"] for i in idx])
     m = simulate_scenarios(sset, K, eps=eps, dt=setup.dt, stiff=setup.stiff)  # (S, N)
     m = type(m)(*(np.asarray(v) for v in m))
-    contact = passive_contact(setup.scenarios, setup.dt)
+    plants = [sc.params() for sc in sset]
+    static = np.array([float(static_tyre_load(p)) for p in plants])
+    rattle = np.array([float(p.rattle) for p in plants])
     for j, i in enumerate(idx):
         r = records[i]
         for k in MEAN_METRICS:
@@ -252,7 +237,7 @@ def simulate_records(records: list[dict], setup: EvalSetup) -> None:
         r["worst_cert_violation"] = float(np.max(m.cert_violation[:, j]))
         for s, sc in enumerate(sset.names):
             r[f"wk@{sc}"] = float(m.wk_rms_accel[s, j])
-        g, where = _constraint_values(m, j, sset, setup, contact)
+        g, where = _constraint_values(m, j, sset, setup, static, rattle)
         r["G"] = g
         for n, v in zip(names, g):
             r[f"g_{n.replace(' ', '_')}"] = float(v)

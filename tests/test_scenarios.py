@@ -44,6 +44,8 @@ def test_scenario_files_json_and_toml(tmp_path):
     ('{"scenarios": [{"road": "iso-Z"}]}', "ISO 8608 class"), ('{"scenarios": [{"road": "paper", "plant": {"mass": 1}}]}', "unknown plant"),
     ('{"scenarios": [{"road": "paper", "duration": -1}]}', "must be > 0"), ('{"scenarios": [{"road": "paper", "speed": 3}]}', "unknown keys"),
     ('{"scenarios": [{"road": "iso-C:-1"}]}', ">= 0"),
+    ('{"scenarios": [{"road": "paper", "plant": {"duration": 1}}]}', "unknown plant"),
+    ('{"scenarios": [{"road": "paper", "plant": {"road": "x"}}]}', "unknown plant"),
 ])
 def test_bad_scenario_files(tmp_path, content, msg):
     f = tmp_path / "bad.json"

@@ -121,7 +121,7 @@ def run(args) -> int:
 
     from ..cli import emit
     from ..controllers import format_gains, gains_json, load_gains
-    from ..io import nan_to_none, prepare_out_dir, write_csv, write_json
+    from ..io import nan_to_none, prepare_out_dir, write_atomic, write_csv, write_json
     from ..params import plant_params
     from ..roads import paper_road
     from ..scenarios import load_scenarios
@@ -161,13 +161,15 @@ def run(args) -> int:
               "grad_time_s": res.grad_time, "step_time_s": res.step_time, "reason": res.reason,
               "train_scenarios": res.road_labels, "out": str(out)}
     K_after = None
+    (out / "gains.json").unlink(missing_ok=True)  # a gains file in DIR is always this run's
     if res.certified:
         # The reported certificate comes from the synthesis module, not the tuning loop.
         c = certify(res.K[0], res.K[1], eps, rho)
         if c.feasible:
             K_after = res.K
+            scope = c.as_dict()
             result.update(certified=True, gamma=c.gamma, K1=K_after[0].tolist(), K2=K_after[1].tolist(),
-                          certificate_scope={k: c.as_dict().get(k) for k in
+                          certificate_scope={k: scope.get(k) for k in
                                              ("guaranteed_road_energy", "ellipsoid_in_ts_region")})
             write_json(out / "gains.json", gains_json(K_after, eps=eps, rho=rho, gamma=c.gamma, certified=True,
                                                       tuned_from=args.start, gamma_budget=cfg.gamma_budget))
@@ -181,8 +183,6 @@ def run(args) -> int:
     if rows:
         header = list(rows[0])
         write_csv(out / "validation.csv", header, [[r[k] for k in header] for r in rows])
-        from ..io import write_atomic
-
         write_atomic(out / "validation.md", markdown(rows))
         result["validation"] = rows
     if res.history:
