@@ -165,3 +165,18 @@ def test_certify_refuses_gains_too_large_to_certify(tmp_path, capsys):
     f.write_text(json.dumps({"K1": [1e308] * 6, "K2": [1.0] * 6}))
     assert main(["certify", "--gains", str(f), "--eps", "0.5", "--rho", "1e-5"]) == 2
     assert "beyond what can be certified" in capsys.readouterr().err
+
+
+def test_result_files_get_the_users_umask(tmp_path):
+    """Atomic writes go through a 0600 temporary file; the result must have the umask's mode."""
+    import os
+    import stat
+
+    from jaxsusp.io import write_json
+
+    old = os.umask(0o022)
+    try:
+        f = write_json(tmp_path / "r.json", {"a": float("nan")})
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(f.stat().st_mode) == 0o644 and json.loads(f.read_text()) == {"a": None}
