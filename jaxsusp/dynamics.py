@@ -75,7 +75,6 @@ class Sample(NamedTuple):
     tyre_ratio: jnp.ndarray  #: k_t·x2 / ((m_s + m_u)·g): dynamic over static tyre load
     tyre_lift: jnp.ndarray  #: k_t·|x2| > (m_s + m_u)·g: the wheel would leave the road
     voltage_ratio: jnp.ndarray  #: |u| / u_lim (before saturation)
-    force_ratio: jnp.ndarray  #: |F_a| / force_region
     travel_ratio: jnp.ndarray  #: |z_s − z_u| / rattle
     cert_ratio: jnp.ndarray  #: max(|F_a|/force_region, ε|u|/u_lim): > 1 outside the certificate's premises
     road_velocity: jnp.ndarray  #: w = ż_r [m/s]
@@ -105,6 +104,7 @@ def observe(m: PlantMatrices, ctrl: Controller, road: Road, x: Float[Array, "6"]
         cert_ratio = jnp.maximum(jnp.abs(force) / p.force_region, jnp.abs(u) * ctrl.eps / p.ulim)
     f = nonlinearity(p, x[4], x[5])
     tyre = p.kt * x[1]
+    static = static_tyre_load(p)
     return Sample(
         accel=accel,
         zs=x[0] + x[1] + zr,
@@ -115,11 +115,10 @@ def observe(m: PlantMatrices, ctrl: Controller, road: Road, x: Float[Array, "6"]
         saturated=jnp.abs(u) > p.ulim,
         outside_ts=jnp.abs(force) > p.force_region,
         outside_cert=cert_ratio > 1.0,
-        tyre_ratio=tyre / static_tyre_load(p),
-        tyre_lift=jnp.abs(tyre) > static_tyre_load(p),
+        tyre_ratio=tyre / static,
+        tyre_lift=jnp.abs(tyre) > static,
         road_velocity=w,
         voltage_ratio=jnp.abs(u) / p.ulim,
-        force_ratio=jnp.abs(force) / p.force_region,
         travel_ratio=jnp.abs(x[0]) / p.rattle,
         cert_ratio=cert_ratio,
         sqrt_arg=arg,

@@ -84,17 +84,12 @@ def check_figure_path(path: str | Path) -> Path:
         raise InputError(f"figure {path}: the file name must end in .png")
     if path.is_dir():
         raise InputError(f"figure {path}: is a directory; give a file name such as {path / 'plot.png'}")
-    parent = path.parent
-    for anc in (parent, *parent.parents):
+    for anc in path.parents:  # a file on the way is named as such, not as "cannot write"
         if anc.exists():
             if not anc.is_dir():
                 raise InputError(f"figure {path}: {anc} is a file, not a directory")
             break
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        probe = parent / f".{path.name}.probe"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise InputError(f"figure {path}: cannot write in {parent} ({e.strerror})") from None
+    from .io import prepare_out_dir
+
+    prepare_out_dir(path.parent, what=f"figure {path}: folder")
     return path

@@ -81,6 +81,16 @@ class ScenarioSet:
     def as_dict(self) -> dict:
         return {"name": self.name, "scenarios": [s.as_dict() for s in self.scenarios]}
 
+    def by_duration(self):
+        """[(horizon [s], indices, stacked plants, stacked roads)]: one batch per horizon,
+        the s-th plant paired with the s-th road."""
+        out = []
+        for d in sorted({s.duration for s in self.scenarios}):
+            idx = [i for i, s in enumerate(self.scenarios) if s.duration == d]
+            out.append((d, idx, stack_params([self.scenarios[i].params() for i in idx]),
+                        stack_roads([self.scenarios[i].road.build() for i in idx])))
+        return out
+
     def __repr__(self) -> str:
         return f"ScenarioSet({self.name!r}, {len(self)} scenarios: {', '.join(self.names)})"
 
@@ -187,10 +197,7 @@ def simulate_scenarios(sset: ScenarioSet, K, eps=1.0, dt: float = DEFAULT_DT,
 
     K = np.asarray(K, float)
     out = [np.array(v) for v in flagged_metrics((len(sset), K.shape[0]), 0)]
-    for d in sorted({s.duration for s in sset}):
-        idx = [i for i, s in enumerate(sset) if s.duration == d]
-        roads = stack_roads([sset.scenarios[i].road.build() for i in idx])
-        plants = stack_params([sset.scenarios[i].params() for i in idx])
+    for d, idx, plants, roads in sset.by_duration():
         m = simulate_batch(plants, K, roads, d, dt, paired=True, stiff=stiff, eps=eps)
         for f, arr in zip(out, m):
             f[idx] = np.asarray(arr)

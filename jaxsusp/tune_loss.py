@@ -35,8 +35,6 @@ from .controllers import FuzzyPDC
 from .dynamics import Sample
 from .errors import InputError
 from .metrics import DEFAULT_DT, Observer, wk_filter_for, check_horizon
-from .params import stack_params
-from .roads import stack_roads
 from .rollout import rollout
 from .solvers import RK4
 
@@ -172,16 +170,12 @@ class Objective:
         self.coords, self.eps, self.w, self.dt = coords, float(eps), w, float(dt)
         self.observer = LossObserver(w, objective, dt)
         self.labels = [sc.name for sc in scenarios]
-        durations = sorted({sc.duration for sc in scenarios})
         groups, order, n_steps, blocks = [], [], [], []
-        for d in durations:
-            idx = [i for i, sc in enumerate(scenarios) if sc.duration == d]
+        for d, idx, plants, roads in scenarios.by_duration():
             n = check_horizon(d, dt)
             b = checkpoint_block(n) if block is None else int(block)
             if n % b:
                 raise InputError(f"block {b} must divide the {n} samples of a {d:g} s scenario")
-            plants = stack_params([scenarios.scenarios[i].params() for i in idx])
-            roads = stack_roads([scenarios.scenarios[i].road.build() for i in idx])
             groups.append((plants, roads))
             order += idx
             n_steps.append(n)

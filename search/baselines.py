@@ -11,36 +11,23 @@ from __future__ import annotations
 import numpy as np
 
 from jaxsusp.controllers import PRESETS, Passive, Skyhook, load_gains
-from jaxsusp.params import static_tyre_load
-
-from .evaluate import MEAN_METRICS, EvalSetup, Envelope
+from .evaluate import MEAN_METRICS, EvalSetup, Envelope, envelope_margins
 
 PER_SCENARIO = ("wk_rms_accel", "rms_accel", "rms_tyre_ratio", "saturation_fraction", "cert_violation",
                 "max_force", "max_deflection", "peak_tyre_load", "road_energy", "valid")
 
 
-def _summary(m, j: int, sset, envelope: Envelope) -> dict:
-    """Summary of member ``j`` of metrics ``m`` (arrays (S, N)) on scenario set ``sset``."""
+def _summary(m, j: int, sset, envelope: Envelope, margins: np.ndarray) -> dict:
+    """Summary of member ``j`` of metrics ``m`` (arrays (S, N)) on scenario set ``sset``;
+    ``margins`` (C, S, N) from :func:`search.evaluate.envelope_margins`."""
     out = {k: float(np.mean(np.asarray(getattr(m, k))[:, j])) for k in MEAN_METRICS}
+    g = margins[:, :, j]  # (C, S)
+    names = envelope.names()
     per = {}
     for s, sc in enumerate(sset):
         row = {k: (bool(np.asarray(getattr(m, k))[s, j]) if k == "valid" else float(np.asarray(getattr(m, k))[s, j]))
                for k in PER_SCENARIO}
-        p = sc.params()
-        fails = []
-        if not row["valid"]:
-            fails.append("invalid run")
-        if envelope.max_saturation is not None and row["saturation_fraction"] > envelope.max_saturation:
-            fails.append("saturation")
-        if envelope.min_cert_validity is not None and row["cert_violation"] > 1 - envelope.min_cert_validity:
-            fails.append("certificate validity")
-        if envelope.tyre_contact and row["peak_tyre_load"] > float(static_tyre_load(p)):
-            fails.append("tyre contact")
-        if envelope.travel and row["max_deflection"] > float(p.rattle):
-            fails.append("travel")
-        if envelope.max_force is not None and row["max_force"] > envelope.max_force:
-            fails.append("force")
-        row["fails"] = fails
+        row["fails"] = ([] if row["valid"] else ["invalid run"]) + [n for n, v in zip(names, g[:, s]) if v > 0]
         per[sc.name] = row
     out["scenarios"] = per
     out["worst_saturation"] = max(r["saturation_fraction"] for r in per.values())
@@ -57,7 +44,7 @@ def ideal_force_summary(ctrl, setup: EvalSetup) -> dict:
     sset = setup.scenario_set()
     runs = [simulate(sc.params(), ctrl, sc.road.build(), sc.duration, setup.dt)[0] for sc in sset]
     m = Metrics(*(np.array([[float(getattr(r, f))] for r in runs]) for f in Metrics._fields))
-    return _summary(m, 0, sset, setup.envelope)
+    return _summary(m, 0, sset, setup.envelope, envelope_margins(m, sset, setup.envelope))
 
 
 def gains_summaries(K: np.ndarray, eps: np.ndarray, setup: EvalSetup) -> list[dict]:
@@ -66,7 +53,8 @@ def gains_summaries(K: np.ndarray, eps: np.ndarray, setup: EvalSetup) -> list[di
 
     sset = setup.scenario_set()
     m = simulate_scenarios(sset, K, eps=eps, dt=setup.dt, stiff="implicit")
-    return [_summary(m, j, sset, setup.envelope) for j in range(len(K))]
+    g = envelope_margins(m, sset, setup.envelope)
+    return [_summary(m, j, sset, setup.envelope, g) for j in range(len(K))]
 
 
 def baseline_summaries(setup: EvalSetup, presets=("paper24",)) -> dict[str, dict]:

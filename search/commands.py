@@ -131,7 +131,9 @@ def _progress_bar(total_evals: int, done: int, desc: str):
 
 
 def run_search_cmd(args: argparse.Namespace) -> int:
-    from .checkpoint import load_checkpoint, nan_to_none, write_json
+    from jaxsusp.io import nan_to_none, write_atomic, write_json
+
+    from .checkpoint import load_checkpoint
     from .ga import run_search
     from .validation import (baselines, choose_best, markdown, plot_front, scenario_markdown, table_rows,
                              validate_front)
@@ -174,8 +176,6 @@ def run_search_cmd(args: argparse.Namespace) -> int:
     write_json(out / "validation.json", {"rule": why, "rows": [
         {"design": design_summary(r["design"]), "train": r["train"], "validation": r["validation"]} for r in rows],
         "baselines": base})
-    from .checkpoint import write_atomic
-
     write_atomic(out / "validation.md", "# Train against validation\n\n" + markdown(flat)
                  + f"\nbest.json: {why}\n\n## Per validation scenario\n\n"
                  + (scenario_markdown(best, base) if valid is not None else ""))
@@ -222,7 +222,8 @@ def _asdict(cfg) -> dict:
 
 
 def run_grid_cmd(args: argparse.Namespace) -> int:
-    from .checkpoint import nan_to_none
+    from jaxsusp.io import nan_to_none
+
     from .evaluate import EvalSetup, check_synth_options
     from .executors import SolvePool
     from .grid import GRID_EPS, GRID_LOG_RHO, grid_axes, plot_grid, read_pareto_csv, run_grid

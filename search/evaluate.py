@@ -179,28 +179,34 @@ def _record_from_solve(point, solved) -> dict:
     return rec
 
 
-def _constraint_values(m, j: int, sset, setup: EvalSetup, static, rattle) -> tuple[np.ndarray, list[str]]:
-    """Per constraint: the worst value over scenarios as g ≤ 0 (pymoo), and which scenario."""
-    env = setup.envelope
-    rows, where = [], []
-
-    def worst(v, names=None):
-        v = np.asarray(v, float)
-        k = int(np.nanargmax(v)) if np.any(np.isfinite(v)) else 0
-        rows.append(float(v[k]) if np.isfinite(v[k]) else PENALTY)
-        where.append(sset.names[k])
-
+def envelope_margins(m, sset, env: Envelope) -> np.ndarray:
+    """g ≤ 0 where met: one row per constraint of ``env.names()``, of shape (C, S, N) for
+    metrics ``m`` of shape (S, N) on scenario set ``sset`` (the one envelope test)."""
+    plants = [sc.params() for sc in sset]
+    static = np.array([float(static_tyre_load(p)) for p in plants])[:, None]
+    rattle = np.array([float(p.rattle) for p in plants])[:, None]
+    rows = []
     if env.max_saturation is not None:
-        worst(m.saturation_fraction[:, j] - env.max_saturation)
+        rows.append(np.asarray(m.saturation_fraction) - env.max_saturation)
     if env.min_cert_validity is not None:
-        worst(m.cert_violation[:, j] - (1.0 - env.min_cert_validity))
+        rows.append(np.asarray(m.cert_violation) - (1.0 - env.min_cert_validity))
     if env.tyre_contact:
-        worst(m.peak_tyre_load[:, j] / static - 1.0)
+        rows.append(np.asarray(m.peak_tyre_load) / static - 1.0)
     if env.travel:
-        worst(m.max_deflection[:, j] / rattle - 1.0)
+        rows.append(np.asarray(m.max_deflection) / rattle - 1.0)
     if env.max_force is not None:
-        worst((m.max_force[:, j] - env.max_force) / env.max_force)
-    return np.array(rows), where
+        rows.append((np.asarray(m.max_force) - env.max_force) / env.max_force)
+    return np.array(rows, dtype=float).reshape(len(rows), *np.shape(m.valid))
+
+
+def _worst(g: np.ndarray, names: list[str]) -> tuple[np.ndarray, list[str]]:
+    """Per constraint, the worst value over scenarios of one member's g (C, S), and where."""
+    vals, where = [], []
+    for row in g:
+        k = int(np.nanargmax(row)) if np.any(np.isfinite(row)) else 0
+        vals.append(float(row[k]) if np.isfinite(row[k]) else PENALTY)
+        where.append(names[k])
+    return np.array(vals), where
 
 
 def simulate_records(records: list[dict], setup: EvalSetup) -> None:
@@ -226,9 +232,7 @@ def simulate_records(records: list[dict], setup: EvalSetup) -> None:
     eps = np.array([records[i]["eps"] for i in idx])
     m = simulate_scenarios(sset, K, eps=eps, dt=setup.dt, stiff=setup.stiff)  # (S, N)
     m = type(m)(*(np.asarray(v) for v in m))
-    plants = [sc.params() for sc in sset]
-    static = np.array([float(static_tyre_load(p)) for p in plants])
-    rattle = np.array([float(p.rattle) for p in plants])
+    margins = envelope_margins(m, sset, setup.envelope)  # (C, S, N)
     for j, i in enumerate(idx):
         r = records[i]
         for k in MEAN_METRICS:
@@ -237,7 +241,7 @@ def simulate_records(records: list[dict], setup: EvalSetup) -> None:
         r["worst_cert_violation"] = float(np.max(m.cert_violation[:, j]))
         for s, sc in enumerate(sset.names):
             r[f"wk@{sc}"] = float(m.wk_rms_accel[s, j])
-        g, where = _constraint_values(m, j, sset, setup, static, rattle)
+        g, where = _worst(margins[:, :, j], sset.names)
         r["G"] = g
         for n, v in zip(names, g):
             r[f"g_{n.replace(' ', '_')}"] = float(v)

@@ -17,8 +17,8 @@ def register(sub) -> None:
                    help="vehicle speed [m/s] of a road that names none (ISO default 20, bump 10)")
     p.add_argument("--seed", type=number_type("--seed", lo=0, integer=True), default=0,
                    help="seed of an ISO road that names none")
-    p.add_argument("--duration", type=number_type("--duration", positive=True, hi=3600.0), default=5.0,
-                   help="horizon [s] (default 5)")
+    p.add_argument("--duration", type=number_type("--duration", positive=True), default=5.0,
+                   help="horizon [s] (default 5; at most 3.6e6 samples, refused up front beyond)")
     p.add_argument("--dt", type=number_type("--dt", positive=True), default=1e-3,
                    help="sample interval of metrics [s]")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a plant parameter")

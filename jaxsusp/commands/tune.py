@@ -23,6 +23,7 @@ METRICS = ("wk_rms_accel", "rms_accel", "max_voltage", "saturation_fraction", "c
 
 
 def register(subparsers) -> None:
+    from ..scenarios import MAX_DURATION
     from ..tune import DEFAULT_TRAIN_ROADS, TuneConfig
     from ..tune_loss import OBJECTIVES, Weights
 
@@ -36,7 +37,7 @@ def register(subparsers) -> None:
                     help="training scenario set: train | validation | a JSON/TOML file (default: --roads)")
     ps.add_argument("--roads", default=DEFAULT_TRAIN_ROADS,
                     help=f"training roads on the nominal car, comma separated ({DEFAULT_TRAIN_ROADS})")
-    ps.add_argument("--duration", type=number_type("--duration", positive=True, hi=600), default=d.duration,
+    ps.add_argument("--duration", type=number_type("--duration", positive=True, hi=MAX_DURATION), default=d.duration,
                     help="horizon of --roads [s]")
     ps.add_argument("--objective", choices=OBJECTIVES, default=d.objective,
                     help="ride objective: wk (ISO 2631-1 weighted RMS, default) | rms")
