@@ -223,6 +223,7 @@ def simulate_records(records: list[dict], setup: EvalSetup) -> None:
             r.setdefault(k, math.nan)
         for n in names:
             r.setdefault(f"g_{n.replace(' ', '_')}", math.nan)
+            r.setdefault(f"at_{n.replace(' ', '_')}", "")
         for sc in sset.names:
             r.setdefault(f"wk@{sc}", math.nan)
     idx = [i for i, r in enumerate(records) if r["status"] == OK]
@@ -243,8 +244,9 @@ def simulate_records(records: list[dict], setup: EvalSetup) -> None:
             r[f"wk@{sc}"] = float(m.wk_rms_accel[s, j])
         g, where = _worst(margins[:, :, j], sset.names)
         r["G"] = g
-        for n, v in zip(names, g):
+        for n, v, w in zip(names, g, where):
             r[f"g_{n.replace(' ', '_')}"] = float(v)
+            r[f"at_{n.replace(' ', '_')}"] = w  # the scenario of the worst margin
         bad = [s for s in range(len(sset)) if not m.valid[s, j]]
         if bad:
             flags = int(np.bitwise_or.reduce(m.flags[bad, j]))
