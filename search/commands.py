@@ -245,6 +245,11 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
     bar.close()
     png = plot_grid(records, eps, log_rho, out / "grid.png", pareto,
                     title=f"design space on scenario set {setup.scenario_set().name}")
+    from .grid_dataset import write_grid_dataset
+
+    nc = write_grid_dataset(records, eps, log_rho, out / "grid.nc", {
+        "scenario_set": setup.scenario_set().name, "objectives": args.objectives,
+        "delta": options.get("delta", "default")})
     counts: dict[str, int] = {}
     for r in records:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
@@ -252,7 +257,7 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
     ok = [r for r in records if r["status"] == "ok"]
     key = "wk_rms_accel" if args.objectives == "comfort" else "rms_accel"
     best = min(ok, key=lambda r: r[key], default=None)
-    result = {"cells": len(records), "counts": counts, "csv": str(out / "grid.csv"), "png": str(png),
+    result = {"cells": len(records), "counts": counts, "csv": str(out / "grid.csv"), "png": str(png), "netcdf": str(nc),
               "best": design_summary(best) if best else None, "best_by": key}
     from jaxsusp.cli import emit
 
