@@ -3,8 +3,9 @@
 For each road amplitude a [m] and frequency f [Hz] the car drives over z_r = a·sin(2πft)
 from x(0) = 0 (one :class:`~jaxsusp.roads.Road` of one sinusoid), with the package's rollout
 engine and RK4 step choice; after a settling time the first harmonic of each output is fitted
-by least squares on [sin 2πft, cos 2πft, 1] over a window of whole periods (an observer fold,
-so no time history is stored).  The gain is that harmonic's amplitude over a.  Where the
+by least squares on [sin 2πft, cos 2πft, 1, t] over a window of whole periods (an observer
+fold, so no time history is stored); the constant and the trend absorb what is left of a slow
+start-up transient (designs a search returns have poles as slow as −0.1 s⁻¹).  The gain is that harmonic's amplitude over a.  Where the
 valve saturates, the force leaves the T-S region, or the square root of (4) varies, the
 measured gain departs from the linearisation (:mod:`jaxsusp.linear`); at small amplitude the
 two agree.
@@ -35,8 +36,8 @@ FIELDS = ("accel", "deflection", "tyre_load", "force", "voltage")
 
 class HarmonicAcc(NamedTuple):
     k: jnp.ndarray  #: samples seen
-    gram: jnp.ndarray  #: (3, 3) Σ φφᵀ over the window, φ = [sin, cos, 1]
-    rhs: jnp.ndarray  #: (3, 5) Σ φ yᵀ
+    gram: jnp.ndarray  #: (4, 4) Σ φφᵀ over the window, φ = [sin, cos, 1, t − t_start]
+    rhs: jnp.ndarray  #: (4, 5) Σ φ yᵀ
     n_saturated: jnp.ndarray  #: window samples with |u| > u_lim
     min_sqrt_arg: jnp.ndarray  #: smallest P_s − |F_a|/A_s [Pa]
     valid: jnp.ndarray  #: finite and the tyre on the road throughout
@@ -51,14 +52,14 @@ class HarmonicObserver(Observer):
     dt: float = eqx.field(static=True)
 
     def init(self):
-        return HarmonicAcc(jnp.asarray(0), jnp.zeros((3, 3)), jnp.zeros((3, 5)), jnp.asarray(0),
+        return HarmonicAcc(jnp.asarray(0), jnp.zeros((4, 4)), jnp.zeros((4, 5)), jnp.asarray(0),
                            jnp.asarray(jnp.inf), jnp.asarray(True))
 
     def update(self, acc: HarmonicAcc, s: Sample):
         k = acc.k + 1
         t = k * self.dt
         on = (k > self.start).astype(float)
-        phi = jnp.array([jnp.sin(self.omega * t), jnp.cos(self.omega * t), 1.0]) * on
+        phi = jnp.array([jnp.sin(self.omega * t), jnp.cos(self.omega * t), 1.0, (k - self.start) * self.dt]) * on
         y = jnp.stack([getattr(s, f) for f in FIELDS])
         return HarmonicAcc(k, acc.gram + jnp.outer(phi, phi), acc.rhs + jnp.outer(phi, y),
                            acc.n_saturated + (s.saturated & (on > 0)), jnp.minimum(acc.min_sqrt_arg, s.sqrt_arg),
