@@ -8,6 +8,7 @@
 2. The train and validation tables side by side against passive, skyhook and paper24, the
    per-scenario validation table, and the certificate's scope of the best design.
 3. results/demo/time_histories.png: the best design against the baselines on road (25).
+4. results/demo/report.html: the run on one self-contained page (``jaxsusp report``).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def main(argv=None) -> int:
     best_file = SEARCH / "best.json"
     if not best_file.exists():
         print("no design met the envelope on every validation scenario: see results/search/validation.md")
-        return 0
+        return cli(["report", str(SEARCH), "--out", str(OUT / "report.html")])
     best = json.loads(best_file.read_text())
     K = js.load_gains(str(best_file))
     c = certify(K[0], K[1], best["eps"], best["rho"])  # a second, independent look at the file
@@ -57,7 +58,8 @@ def main(argv=None) -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     plot_time_histories(runs, p, OUT / "time_histories.png", title="road (25), 5 s")
     print(f"figures: {SEARCH / 'pareto.png'}, {OUT / 'time_histories.png'}; demo took {time.perf_counter() - t0:.0f} s")
-    return 0
+    # One page for the whole run (figures embedded): `jaxsusp report` prints its path.
+    return cli(["report", str(SEARCH), "--out", str(OUT / "report.html")])
 
 
 if __name__ == "__main__":
