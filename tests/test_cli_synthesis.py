@@ -9,6 +9,17 @@ import pytest
 from jaxsusp.cli import main
 
 
+#: The keys docs/cli.md promises for design --json (and, for certify, its own list).
+DESIGN_KEYS = {"eps", "rho", "status", "feasible", "gamma", "gamma_star", "K1", "K2", "verified",
+               "criterion", "delta", "solver", "solver_status", "solve_time", "reason", "mu", "margins",
+               "ellipsoid_in_region", "guaranteed_road_energy", "ellipsoid_q55", "ellipsoid_in_ts_region"}
+MARGIN_KEYS = {"ok", "margin19", "margin23", "margin_q", "max_real_eig", "hinf", "gamma", "reason",
+               "ellipsoid_q55"}
+CERTIFY_KEYS = {"certified", "gamma", "gains", "eps", "rho", "status", "solver", "solver_status",
+                "solve_time", "reason", "margins", "guaranteed_road_energy", "ellipsoid_q55",
+                "ellipsoid_in_ts_region"}
+
+
 def run_json(capsys, argv):
     rc = main(argv)
     out = capsys.readouterr()
@@ -18,7 +29,8 @@ def run_json(capsys, argv):
 def test_design_json_keys_and_gains_file(capsys, tmp_path):
     rc, d, _ = run_json(capsys, ["design", "--eps", "0.516", "--rho", "3.98e-5", "--json"])
     assert rc == 0
-    assert {"eps", "rho", "status", "feasible", "gamma", "K1", "K2", "verified"} <= set(d)
+    assert DESIGN_KEYS <= set(d), DESIGN_KEYS - set(d)
+    assert MARGIN_KEYS <= set(d["margins"]), MARGIN_KEYS - set(d["margins"])
     assert d["feasible"] and d["verified"] and len(d["K1"]) == len(d["K2"]) == 6
     assert d["status"] == "verified" and d["ellipsoid_in_region"] is False
     assert d["guaranteed_road_energy"] == pytest.approx(d["rho"] / d["gamma"] ** 2, rel=1e-12)
@@ -42,6 +54,8 @@ def test_certify_paper24(capsys):
     rc, c, _ = run_json(capsys, ["certify", "--gains", "paper24", "--eps", "0.516",
                                  "--rho", "3.98e-5", "--json"])
     assert rc == 0 and c["certified"] is True and 11.6 < c["gamma"] < 12.2
+    assert CERTIFY_KEYS <= set(c), CERTIFY_KEYS - set(c)
+    assert c["gains"] == "paper24" and c["eps"] == 0.516 and c["rho"] == 3.98e-5
     assert c["guaranteed_road_energy"] == pytest.approx(3.98e-5 / c["gamma"] ** 2, rel=1e-12)
     assert c["ellipsoid_in_ts_region"] is True and 0 < c["ellipsoid_q55"] <= 800.0**2
 
@@ -57,9 +71,36 @@ def test_design_ellipsoid_in_region_flag(capsys):
     assert inside["ellipsoid_in_ts_region"] is True and inside["ellipsoid_q55"] <= 800.0**2
 
 
-def test_certify_text_output(capsys):
+def test_certify_text_output(capsys, tmp_path):
+    """The text verdict carries a γ that python-control confirms as a bound on paper24's vertex
+    loops (and within 5 % of their largest H∞ norm, 11.58 against γ ≈ 11.90 when measured, so
+    it is paper24's γ, not any large number), and the road-energy bound ρ/γ²; gains that make a vertex loop unstable
+    print certified=False."""
+    import re
+
+    import control
+    import numpy as np
+
+    from jaxsusp.controllers import load_gains
+    from jaxsusp.synthesis import plant_data
+
     assert main(["certify", "--gains", "paper24", "--eps", "0.516", "--rho", "3.98e-5"]) == 0
-    assert "certified=True" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    m = re.search(r"certified=True, gamma = ([0-9.]+), road energy <= ([0-9.e+-]+) m\^2/s", out)
+    assert m, out
+    gamma, energy = float(m.group(1)), float(m.group(2))
+    D, K = plant_data(), load_gains("paper24")
+    w = np.logspace(-3, 5, 40000)
+    hinf = max(np.abs(control.ss(A + k * D.B2 @ K[i : i + 1], D.B1, D.C, 0)(1j * w)).max()
+               for i, A in enumerate(D.A) for k in (0.516, 1.0))
+    assert hinf <= gamma * (1 + 1e-5) and gamma < 1.05 * hinf
+    assert energy == pytest.approx(3.98e-5 / gamma**2, rel=2e-3)
+    bad = K.copy()
+    bad[:, 5] *= -1
+    f = tmp_path / "bad.json"
+    f.write_text(json.dumps({"K1": bad[0].tolist(), "K2": bad[1].tolist()}))
+    assert main(["certify", "--gains", str(f), "--eps", "0.516", "--rho", "3.98e-5"]) == 0
+    assert "certified=False" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("argv", [

@@ -8,17 +8,45 @@ import numpy as np
 import pytest
 
 import jaxsusp as js
-from jaxsusp.model import nonlinearity, output_matrix, state_matrix, vertex_matrices
-from jaxsusp.roads import ISO8608_GD0, road_input
+from jaxsusp.model import (disturbance_matrix, input_matrix, nonlinearity, output_matrix, state_matrix,
+                           vertex_matrices)
+from jaxsusp.roads import road_input
 from jaxsusp.stepsize import rk4_max_step
 
 
-def test_ts_model_is_exact_inside_the_region(plant):
-    """Sector nonlinearity: h1·A1 + h2·A2 = A(f) for f in [f_min, f_max]."""
-    A1, A2 = vertex_matrices(plant)
-    for f in (2800.0, 3100.0, 3568.0):
-        h1 = (plant.fmax - f) / (plant.fmax - plant.fmin)
-        np.testing.assert_allclose(h1 * A1 + (1 - h1) * A2, state_matrix(plant, f), rtol=1e-12)
+def _plant_rhs(p, x, w, u):
+    """ẋ of the nonlinear plant (1)–(4), typed again from the paper (not from jaxsusp.model)."""
+    x1, x2, x3, x4, x5, x6 = x
+    f = np.sqrt(p.Ps - np.sign(x6) * x5 / p.As)
+    fs = p.ks * x1 + p.cs * (x3 - x4)
+    return np.array([
+        x3 - x4,
+        x4 - w,
+        (-fs + x5) / p.ms,
+        (fs - p.kt * x2 - p.ct * (x4 - w) - x5) / p.mu,
+        -p.beta * x5 - p.alpha * p.As**2 * (x3 - x4) + p.gam * p.As * f * x6,
+        (-x6 + p.Kc * u) / p.tau,
+    ])
+
+
+def test_ts_model_is_exact_inside_the_region():
+    """Sector nonlinearity: inside the region the two-vertex T-S model (6),
+    Σ h_i(f)·A_i·x + B1·w + B2·u with h1 = (f_max − f)/(f_max − f_min), reproduces the
+    nonlinear plant typed from the paper, at random states with |F_a| ≤ 800 N.  A tyre damping
+    is set so that every entry of A, B1 and B2 is exercised."""
+    p = js.plant_params(ct=150.0)
+    A1, A2 = (np.asarray(a) for a in vertex_matrices(p))
+    B1, B2 = np.asarray(disturbance_matrix(p)), np.asarray(input_matrix(p))
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        x = rng.normal(size=6) * np.array([0.02, 0.005, 0.5, 1.0, 0.0, 1e-4])
+        x[4] = rng.uniform(-800.0, 800.0)
+        w, u = rng.normal(), rng.uniform(-2.5, 2.5)
+        f = np.sqrt(p.Ps - np.sign(x[5]) * x[4] / p.As)
+        assert p.fmin <= f <= p.fmax
+        h1 = (p.fmax - f) / (p.fmax - p.fmin)
+        ts = (h1 * A1 + (1 - h1) * A2) @ x + B1[:, 0] * w + B2[:, 0] * u
+        np.testing.assert_allclose(ts, _plant_rhs(p, x, w, u), rtol=1e-10, atol=1e-12)
 
 
 def test_output_matrix_is_the_third_row_of_A(plant):
@@ -56,16 +84,32 @@ def test_paper_road_is_equation_25():
     assert float(road_input(js.paper_road(), t)[0]) == pytest.approx(z, rel=1e-14)
 
 
-def test_iso_road_variance_matches_the_psd_integral():
-    """Variance of a harmonic-superposition road = ∫ G_d(n) dn over the band (ISO 8608)."""
-    lo, hi = 0.011, 2.83
-    r = js.iso8608_road("C", speed=20.0, seed=0, n_components=2000, band=(lo, hi))
-    variance = float(np.sum(np.asarray(r.amp) ** 2) / 2)
-    exact = ISO8608_GD0["C"] * 0.1**2 * (1 / lo - 1 / hi)  # ∫ G0 (n/n0)^-2 dn
-    assert variance == pytest.approx(exact, rel=0.02)
-    # classes step by a factor 4 in PSD, 2 in amplitude
-    rd = js.iso8608_road("D", speed=20.0, seed=0, n_components=2000, band=(lo, hi))
-    np.testing.assert_allclose(np.asarray(rd.amp) / np.asarray(r.amp), 2.0)
+#: ISO 8608:2016 Table 1, geometric mean of G_d(n0) per class [1e-6 m³], n0 = 0.1 cycles/m
+#: (typed from the standard, not from jaxsusp.roads).
+ISO8608_TABLE = {"A": 16.0, "B": 64.0, "C": 256.0, "D": 1024.0, "E": 4096.0}
+
+
+@pytest.mark.parametrize("cls", sorted(ISO8608_TABLE))
+def test_iso_road_variance_matches_the_psd_integral(cls):
+    """Variance of a harmonic-superposition road = ∫ G_d(n) dn, with G_d(n) = G_d(n0)(n/n0)^-2
+    and G_d(n0) from the standard's table, over the whole band and over each octave from
+    0.1 to 1.6 cycles/m (2000 components: the midpoint rule is then within 1 % per octave),
+    and the time frequencies are n·v."""
+    lo, hi, speed = 0.011, 2.83, 20.0
+    r = js.iso8608_road(cls, speed=speed, seed=0, n_components=2000, band=(lo, hi))
+    amp, freq = np.asarray(r.amp), np.asarray(r.freq)
+    g0 = ISO8608_TABLE[cls] * 1e-6
+
+    def integral(a, b):  # ∫_a^b g0 (n/0.1)^-2 dn
+        return g0 * 0.1**2 * (1 / a - 1 / b)
+
+    assert np.sum(amp**2) / 2 == pytest.approx(integral(lo, hi), rel=0.02)
+    n = freq / speed
+    assert lo < n.min() and n.max() < hi
+    for k in range(4):
+        a, b = 0.1 * 2**k, 0.1 * 2 ** (k + 1)
+        band = (n >= a) & (n < b)
+        assert np.sum(amp[band] ** 2) / 2 == pytest.approx(integral(a, b), rel=0.01), (a, b)
 
 
 def test_iso_road_is_seeded():
@@ -81,8 +125,18 @@ def test_bad_plant_parameters_raise(bad):
 
 
 def test_params_print_and_override():
+    """An override reaches the physics: the passive quarter car's eigenvalues from the model
+    with ms=320 equal those of the 4-state matrix built by hand with 320 kg (Table 1's other
+    values typed in), and differ from the default car's; the printout shows the value."""
     p = js.plant_params(ms=320)
-    assert p.ms == 320.0 and "ms=320" in repr(p)
+    ms, mu, cs, ks, kt = 320.0, 59.0, 1000.0, 16812.0, 190000.0
+    hand = np.array([[0, 0, 1, -1], [0, 0, 0, 1], [-ks / ms, 0, -cs / ms, cs / ms],
+                     [ks / mu, -kt / mu, cs / mu, -cs / mu]])
+    ours = np.sort_complex(np.linalg.eigvals(np.asarray(state_matrix(p, 3000.0))[:4, :4]))
+    np.testing.assert_allclose(ours, np.sort_complex(np.linalg.eigvals(hand)), rtol=1e-12)
+    default = np.sort_complex(np.linalg.eigvals(np.asarray(state_matrix(js.plant_params(), 3000.0))[:4, :4]))
+    assert np.abs(default - ours).max() > 0.1
+    assert "ms=320," in repr(p) and "mu=59," in repr(p)
 
 
 @pytest.mark.parametrize("content", ['{"K1": [1,2,3], "K2": [1,2,3,4,5,6]}', '{"K1": [1,2,3,4,5,"a"], "K2": [1,2,3,4,5,6]}', "not json", '[1, 2]', '{"K1": [1,2,3,4,5,NaN], "K2": [1,2,3,4,5,6]}'])

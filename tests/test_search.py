@@ -205,6 +205,12 @@ def test_cli_search_end_to_end_with_the_real_synthesis(tmp_path, capsys):
     assert main(argv) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["evaluations"] == 4 and isinstance(res["pareto"], list)
+    keys = {"best", "best_rule", "best_validation", "pareto", "evaluations", "generations", "seconds",
+            "out", "baselines"}  # docs/search.md
+    assert keys <= set(res), keys - set(res)
+    assert res["generations"] == 1 and res["out"] == str(out)
+    designs = (out / "designs.csv").read_text().splitlines()
+    assert len(designs) == 1 + 4
     for name in ("designs.csv", "checkpoint.json", "metadata.json", "pareto.png", "validation.md",
                  "validation.json"):
         assert (out / name).is_file(), name

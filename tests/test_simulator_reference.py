@@ -4,25 +4,37 @@ import numpy as np
 import pytest
 
 import jaxsusp as js
-from jaxsusp.metrics import FLAG_TYRE_LIFT
+from jaxsusp.metrics import FLAG_STEP_FAILURE, FLAG_TYRE_LIFT
+from jaxsusp.reference import _road as reference_road
+from jaxsusp.simulate import _run_one, substeps_of
+from jaxsusp.solvers import Adaptive
 
 CASES = [("passive", None), ("skyhook", None), ("fuzzy", "paper24"), ("fuzzy", "paper26"), ("fuzzy", "paper27")]
 RTOL = 5e-3  # the issue's 0.5 %; measured agreement is ~1e-7
 
 
-def _compare(ours, ref, rtol=RTOL, flags=0):
+def _reference_peak_zs(ref_states, road, dt=1e-3):
+    """max |z_s| on the sample grid from the reference's states: z_s = x1 + x2 + z_r [m]."""
+    t = dt * np.arange(1, len(ref_states) + 1)
+    zr = np.array([reference_road(road, tk)[0] for tk in t])
+    return float(np.max(np.abs(ref_states[:, 0] + ref_states[:, 1] + zr)))
+
+
+def _compare(ours, ref, rtol=RTOL, flags=0, states=None, road=None):
     assert ref["success"]
     assert int(ours.flags) == flags and bool(ours.valid) == (flags == 0)
     for key in ("rms_accel", "rms_zs", "max_deflection", "rms_tyre_load", "max_force"):
         assert float(getattr(ours, key)) == pytest.approx(ref[key], rel=rtol, abs=1e-9), key
+    if states is not None:
+        assert float(ours.peak_zs) == pytest.approx(_reference_peak_zs(states, road), rel=rtol)
 
 
 @pytest.mark.parametrize("controller,gains", CASES)
 def test_paper_road_matches_reference(plant, road, reference, controller, gains):
     K = js.load_gains(gains) if gains else None
-    ref, _ = reference(("paper", controller, gains), plant, controller, K, road)
+    ref, X = reference(("paper", controller, gains), plant, controller, K, road)
     ours, _ = js.simulate(plant, js.make_controller(controller, gains), road)
-    _compare(ours, ref)
+    _compare(ours, ref, states=X, road=road)
     if controller == "fuzzy":
         assert float(ours.max_voltage) == pytest.approx(ref["max_voltage"], rel=1e-3)
 
@@ -40,9 +52,9 @@ def test_perturbed_plant_matches_reference(reference, road, controller, gains):
 def test_iso_road_matches_reference(plant, reference, controller, gains):
     iso = js.iso8608_road("C", speed=15.0, seed=3, n_components=60)
     K = js.load_gains(gains) if gains else None
-    ref, _ = reference(("iso", controller, gains), plant, controller, K, iso, duration=3.0)
+    ref, X = reference(("iso", controller, gains), plant, controller, K, iso, duration=3.0)
     ours, _ = js.simulate(plant, js.make_controller(controller, gains), iso, duration=3.0)
-    _compare(ours, ref)
+    _compare(ours, ref, states=X, road=iso)
 
 
 def test_bump_road_matches_reference(plant, reference):
@@ -56,9 +68,17 @@ def test_bump_road_matches_reference(plant, reference):
     static = (plant.ms + plant.mu) * plant.gravity
     lift = np.abs(plant.kt * X[:, 1]) > static
     assert lift.any()
-    _compare(ours, ref, flags=FLAG_TYRE_LIFT)
+    _compare(ours, ref, flags=FLAG_TYRE_LIFT, states=X, road=bump)
     assert float(ours.tyre_lift_fraction) == pytest.approx(lift.mean(), abs=2e-3)
     assert float(ours.peak_tyre_load) == pytest.approx(np.abs(plant.kt * X[:, 1]).max(), rel=1e-3)
+    # The bump drives the actuator out of the ±800 N T-S region and the valve into saturation
+    # (both shares are well above one sample in the reference), so both counts are exercised.
+    # abs 2e-3 = 3 samples of 1500: a sample on the threshold may fall either way.
+    assert plant.force_region == 800.0 and plant.ulim == 2.5
+    outside = np.abs(X[:, 4]) > 800.0
+    assert 0.01 < outside.mean() < 0.99 and ref["saturation_fraction"] > 0.01
+    assert float(ours.ts_violation) == pytest.approx(outside.mean(), abs=2e-3)
+    assert float(ours.saturation_fraction) == pytest.approx(ref["saturation_fraction"], abs=2e-3)
 
 
 def test_stiff_candidate_is_simulated_correctly_or_flagged(plant, road, reference):
@@ -90,3 +110,24 @@ def test_rk4_beyond_its_stability_limit_is_wrong(plant, road, reference):
     good, _ = js.simulate(plant, js.FuzzyPDC(K), road)
     assert abs(float(bad.rms_accel) / ref["rms_accel"] - 1) > 1e-3
     assert abs(float(good.rms_accel) / ref["rms_accel"] - 1) < 1e-5
+
+
+def test_single_run_takes_the_implicit_path_and_matches_radau(plant, road, reference):
+    """simulate() of one stiff gain set (spool gain −4e7: RK4 unstable at any practical step)
+    chooses the implicit Kvaerno5 path by itself; its metrics match scipy's Radau."""
+    K = js.load_gains("paper24")
+    K[:, 5] = -4e7
+    assert substeps_of(plant, js.FuzzyPDC(K), 1e-3) == 0  # the automatic choice: implicit
+    ref, X = reference(("stiff",), plant, "fuzzy", K, road, duration=1.0, method="Radau", rtol=1e-8, atol=1e-10)
+    ours, _ = js.simulate(plant, js.FuzzyPDC(K), road, duration=1.0)
+    _compare(ours, ref, states=X, road=road)
+
+
+def test_adaptive_step_failure_is_flagged(plant, road):
+    """An adaptive run that runs out of steps (4 steps for 100 samples) is flagged
+    FLAG_STEP_FAILURE and invalid (the samples past the failure are not finite, so other bits
+    are set too); the same road and gains integrate validly with room enough (the implicit
+    single run above).  The bit itself is what must say why."""
+    ctrl = js.FuzzyPDC(js.load_gains("paper24"))
+    short, _ = _run_one(plant, ctrl, road, Adaptive(method="tsit5", max_steps=4), 100, 1e-3, False)
+    assert int(short.flags) & FLAG_STEP_FAILURE and not bool(short.valid)

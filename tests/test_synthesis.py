@@ -27,6 +27,12 @@ def dp():
 
 
 @pytest.fixture(scope="module")
+def paper_logdet(dp):
+    """The default (logdet) design at the paper's point, solved once for the module."""
+    return dp.design(*PAPER)
+
+
+@pytest.fixture(scope="module")
 def cp_():
     return CertifyProblem()
 
@@ -132,15 +138,51 @@ def test_problems_are_dpp(dp, cp_):
     assert Projector().problem.is_dcp(dpp=True)
 
 
-def test_result_prints_and_serialises(dp, tmp_path):
-    r = dp.design(*PAPER)
-    text = str(r)
-    assert "gamma" in text and "K1" in text and "margins" in text
+def parse_printout(text):
+    """(γ, K (2, 6)) as printed by a DesignResult (6 significant digits)."""
+    import re
+
+    gamma = float(re.search(r"gamma = ([0-9.eE+-]+)", text).group(1))
+    K = [[float(v) for v in re.search(rf"K{i} = \[([^\]]*)\]", text).group(1).split(",")] for i in (1, 2)]
+    return gamma, np.array(K)
+
+
+def test_result_prints_and_serialises(paper_logdet, tmp_path):
+    """The printout's γ and gains are the design's (to the 6 digits printed), and they hold up:
+    python-control's H∞ norm of every printed vertex closed loop is below the printed γ; the
+    gains file round-trips to the same gains."""
+    r = paper_logdet
+    gamma, K = parse_printout(str(r))
+    assert "margins" in str(r)
+    np.testing.assert_allclose(K, r.K, rtol=5e-6)
+    assert gamma == pytest.approx(r.gamma, rel=5e-6)
+    for i, A in enumerate(D.A):
+        for k in (r.eps, 1.0):
+            assert dense_hinf(A + k * D.B2 @ K[i : i + 1]) <= gamma * (1 + 1e-5)
     f = tmp_path / "g.json"
     import json
 
     f.write_text(json.dumps(r.gains_json()))
-    np.testing.assert_allclose(load_gains(str(f)), r.K)
+    np.testing.assert_allclose(load_gains(str(f)), r.K, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("criterion", ["h2", "effort", "margin", "weighted"])
+def test_stage2_criteria_verified_independently(dp, paper_logdet, criterion):
+    """Each non-default stage-2 criterion gives a design that the suite's own checks certify,
+    within the budget γ ≤ (1+δ)γ*.  h2 and effort minimise C·Q·Cᵀ and max_i K_i·Q·K_iᵀ over the
+    same feasible set as logdet, so their values (numpy, from the returned Q and K) are no
+    larger than the logdet design's."""
+    r = dp.design(*PAPER, criterion=criterion)
+    check_independently(r)
+    assert r.criterion == criterion
+    assert r.gamma <= (1 + r.delta) * r.gamma_star * (1 + 1e-6)
+    ref = paper_logdet
+    if criterion == "h2":
+        assert (D.C @ r.Q @ D.C.T).item() <= (D.C @ ref.Q @ D.C.T).item() * (1 + 1e-4)
+    if criterion == "effort":
+        def effort(x):
+            return max((x.K[i] @ x.Q @ x.K[i]).item() for i in range(2))
+        assert effort(r) <= effort(ref) * (1 + 1e-4)
 
 
 @pytest.mark.parametrize("eps,rho", [(0.0, 1e-5), (1.0, 1e-5), (-0.1, 1), (0.5, 0.0), (0.5, -1),

@@ -123,10 +123,15 @@ def _noop_project(X, coords, eps, rho, budget, metric=None):
 
 def test_uncertified_steps_are_never_accepted():
     """Without projection, Adam's raw targets: small ones stay inside the certified set, large
-    ones leave it.  The loop must keep some and refuse others, and every point it kept must
-    pass the synthesis' certify and the suite's own independent check."""
+    ones leave it, or leave a γ budget 0.3 % above paper24's (a raw step that stays stable and
+    even certifies, but at a larger γ, is then not certified *within the budget*: without the
+    budget every raw target that was integrable happened to certify, so a loop that never
+    certified would have passed).  The loop must keep some and refuse others, and every point
+    it kept must pass the suite's own independent check, within the budget."""
     p = plant_params()
-    cfg = TuneConfig(EPS, RHO, steps=6, lr=0.3, roads="paper", duration=0.2, max_halvings=3)
+    budget = 1.003 * certify(*load_gains("paper24"), EPS, RHO).gamma
+    cfg = TuneConfig(EPS, RHO, steps=6, lr=0.3, roads="paper", duration=0.2, max_halvings=3,
+                     gamma_budget=budget)
     res = tune(load_gains("paper24"), cfg, project=_noop_project)
     assert res.rejected > 0 or any(h["halvings"] > 0 for h in res.history)
     assert res.accepted > 0
@@ -136,6 +141,7 @@ def test_uncertified_steps_are_never_accepted():
         K = np.reshape(Kt, (2, 6))
         r = certify(K[0], K[1], EPS, RHO, p=p)
         check_independently(r)
+        assert r.gamma <= budget * (1 + 1e-6)
 
 
 def test_start_moved_into_a_gamma_budget_below_its_gamma():
@@ -161,7 +167,12 @@ def test_cli_output_certifies_independently(capsys, tmp_path):
                "--no-progress", "--out", str(out), "--json"])
     assert rc == 0
     d = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert {"K1", "K2", "certified", "gamma", "before", "after", "certificate_scope"} <= set(d)
+    keys = {"certified", "gamma", "K1", "K2", "from", "eps", "rho", "gamma_budget", "gamma_start",
+            "objective", "scenarios", "steps", "accepted", "rejected", "retracted", "steps_run",
+            "start_loss", "best_loss", "grad_time_s", "step_time_s", "reason", "train_scenarios", "out",
+            "certificate_scope", "before", "after", "wall_s"}  # docs/cli.md (validation: not with --no-validate)
+    assert keys <= set(d), keys - set(d)
+    assert d["accepted"] + d["rejected"] + d["retracted"] == d["steps_run"] == 3
     assert d["certified"] is True
     K = load_gains(str(out / "gains.json"))
     np.testing.assert_array_equal(K, np.array([d["K1"], d["K2"]]))
