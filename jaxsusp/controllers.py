@@ -148,8 +148,11 @@ def load_gains(spec: str) -> np.ndarray:
     would otherwise load like certified ones.  Raises :class:`InputError` for an unknown
     name, a missing, malformed or self-declared uncertified file.
     """
-    if spec in PRESETS:
-        return gains_array(PRESETS[spec]["K1"], PRESETS[spec]["K2"])
+    return load_gains_and_sector(spec)[0]
+
+
+def _read_gains_file(spec: str) -> dict:
+    """The JSON object of a gains file, read once; :class:`InputError` if it cannot be."""
     path = Path(spec)
     if not path.suffix == ".json" and not path.exists():
         raise InputError(
@@ -163,13 +166,32 @@ def load_gains(spec: str) -> np.ndarray:
         raise InputError(f"gains file {spec} cannot be read: {e}") from None
     except json.JSONDecodeError as e:
         raise InputError(f"gains file {spec} is not valid JSON: {e.msg} at line {e.lineno}") from None
+    except RecursionError:
+        raise InputError(f"gains file {spec} is nested too deeply to be a gains file") from None
     if not isinstance(data, dict) or "K1" not in data or "K2" not in data:
         raise InputError(f"gains file {spec} must be a JSON object with keys K1 and K2")
     for key in ("certified", "verified"):
         if data.get(key) is False:
             raise InputError(f"gains file {spec} says {key}: false; remove that key to use "
                              "these gains anyway")
-    return gains_array(data["K1"], data["K2"])
+    return data
+
+
+def _sector(eps, spec: str) -> float:
+    if eps is None:
+        return 1.0
+    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 < eps < 1.0:
+        raise InputError(f"gains file {spec}: eps must be a number in (0, 1), got {eps!r}")
+    return float(eps)
+
+
+def load_gains_and_sector(spec: str) -> tuple[np.ndarray, float]:
+    """(gains (2, 6), the ε they were designed at — 1.0 when the file has no ``eps``) from a
+    preset or a gains file, the file read once (see :func:`load_gains`)."""
+    if spec in PRESETS:
+        return gains_array(PRESETS[spec]["K1"], PRESETS[spec]["K2"]), float(PRESETS[spec]["eps"])
+    data = _read_gains_file(spec)
+    return gains_array(data["K1"], data["K2"]), _sector(data.get("eps"), spec)
 
 
 def gains_json(K: np.ndarray, **extra) -> dict:
@@ -180,17 +202,7 @@ def gains_json(K: np.ndarray, **extra) -> dict:
 
 def gains_sector(spec: str) -> float:
     """The ε a preset or gains file was designed at (its ``eps`` key), 1.0 when it has none."""
-    if spec in PRESETS:
-        return float(PRESETS[spec]["eps"])
-    try:
-        eps = json.loads(Path(spec).read_text()).get("eps")
-    except (OSError, ValueError, AttributeError):
-        return 1.0  # load_gains reports an unreadable file
-    if eps is None:
-        return 1.0
-    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 < eps < 1.0:
-        raise InputError(f"gains file {spec}: eps must be a number in (0, 1), got {eps!r}")
-    return float(eps)
+    return load_gains_and_sector(spec)[1]
 
 
 def make_controller(kind: str, gains: str | np.ndarray | None = None):
@@ -202,6 +214,6 @@ def make_controller(kind: str, gains: str | np.ndarray | None = None):
     if kind == "fuzzy":
         if isinstance(gains, np.ndarray):
             return FuzzyPDC(jnp.asarray(gains))
-        spec = gains or "paper24"
-        return FuzzyPDC(jnp.asarray(load_gains(spec)), gains_sector(spec))
+        K, sector = load_gains_and_sector(gains or "paper24")  # one read of the file
+        return FuzzyPDC(jnp.asarray(K), sector)
     raise InputError(f"unknown controller {kind!r}: use passive, skyhook or fuzzy")

@@ -107,12 +107,19 @@ class TuneResult:
     grad_time: float = 0.0  #: mean seconds per value_and_grad (after the first, compiling one)
     step_time: float = 0.0  #: mean wall seconds per tuning step (gradient + projection + certify)
     road_labels: list = field(default_factory=list)  #: the training scenarios' names
+    certificate: object = None  #: certify's answer on ``K`` (the final check), when posed
 
 
 def accept(K: np.ndarray, p: PlantParams, eps: float, rho: float, gamma_budget: float | None,
            dt: float, plants: PlantParams | None = None):
     """(ok, γ, substeps): certified by :func:`certify` within the budget, and integrable by
     RK4 on every plant of ``plants`` (a stack; default: ``p``)."""
+    ok, r, sub = _accept(K, p, eps, rho, gamma_budget, dt, plants)
+    return ok, r.gamma if r is not None and r.feasible else None, sub
+
+
+def _accept(K, p, eps, rho, gamma_budget, dt, plants=None):
+    """:func:`accept` with the certificate itself (None when it was not posed) for γ."""
     K = np.asarray(K, float)
     if not np.all(np.isfinite(K)):
         return False, None, -1
@@ -125,7 +132,7 @@ def accept(K: np.ndarray, p: PlantParams, eps: float, rho: float, gamma_budget: 
     # placed on the budget is within it.
     ok = bool(r.feasible) and (gamma_budget is None
                                or r.gamma <= gamma_budget * (1 + GAMMA_MARGIN) * (1 + 1e-9))
-    return ok, r.gamma if r.feasible else None, sub
+    return ok, r, sub
 
 
 def _metric(state) -> dict:
@@ -223,13 +230,19 @@ def _try_step(s: _Search, opt, g, project, coords, p, cfg, eps, rho, plants):
 
 
 def tune(K0, cfg: TuneConfig, p: PlantParams | None = None, on_step=None,
-         project=None) -> TuneResult:
+         project=None, on_start=None, on_checkpoint=None, resume: dict | None = None) -> TuneResult:
     """Projected Adam from gains ``K0`` (2, 6) on the config's scenario set; see the module
     docstring.  ``p`` is the plant the certificate is for (default: the nominal one).
 
     ``on_step(k, info)`` is called after every step (a progress bar); ``project`` replaces the
     projection (tests: a no-op projection must still never let an uncertified step in).
+    ``on_checkpoint(state)`` gets, after every step but the last, the loop's whole state as
+    plain data (:mod:`jaxsusp.tune_checkpoint`); ``resume=state`` continues from it exactly as
+    the uninterrupted loop would (there is no random generator: the loop is deterministic).
+    ``on_start(done)`` is called once the start (or ``resume``) is in place, before step ``done``.
     """
+    from .tune_checkpoint import loop_state, restore_loop
+
     require_x64()
     p = plant_params() if p is None else p
     eps, rho = _checked_config(cfg)
@@ -237,15 +250,21 @@ def tune(K0, cfg: TuneConfig, p: PlantParams | None = None, on_step=None,
     K0 = np.asarray(K0, float).reshape(2, 6)
     res = TuneResult(False, None, None, K0, None, road_labels=sset.names)
     obj_plants = stack_params([sc.params() for sc in sset])
-    start, coords, project = _start(K0, p, cfg, eps, rho, project, res, obj_plants)
-    if start is None:
-        return res
-    obj = Objective(sset, coords, eps, cfg.weights, cfg.objective, cfg.dt)
     sched = optax.cosine_decay_schedule(cfg.lr, max(cfg.steps, 1), alpha=0.1)
     opt = optax.chain(optax.zero_nans(), optax.clip_by_global_norm(cfg.clip), optax.adam(sched))
-    s = _Search(start, opt.init(start.X))
+    if resume is None:
+        start, coords, project = _start(K0, p, cfg, eps, rho, project, res, obj_plants)
+        if start is None:
+            return res
+        s, first = _Search(start, opt.init(start.X)), 0
+    else:
+        first, coords, s = restore_loop(resume, opt, res, cfg.steps)
+        project = default_projection(p, coords) if project is None else project
+    obj = Objective(sset, coords, eps, cfg.weights, cfg.objective, cfg.dt)
+    if on_start is not None:
+        on_start(first)
     g_times, s_times = [], []
-    for k in range(cfg.steps + 1):  # the last pass only evaluates the final point
+    for k in range(first, cfg.steps + 1):  # the last pass only evaluates the final point
         t0 = time.perf_counter()
         if s.moved:
             (loss, ride), g = obj.value_and_grad(s.cur.X, s.cur.sub)
@@ -277,14 +296,19 @@ def tune(K0, cfg: TuneConfig, p: PlantParams | None = None, on_step=None,
             on_step(k, info)
         if done:
             break
+        if on_checkpoint is not None:
+            on_checkpoint(loop_state(k + 1, s, res, coords))
     res.steps_run = k
     res.accepted = k - res.rejected - res.retracted
     res.best_loss, res.K = s.last[1], s.last[0].K  # monotone: the last kept point is the best
     # Second opinion on the answer, independent of the loop's bookkeeping.
-    ok, res.gamma, _ = accept(res.K, p, eps, rho, cfg.gamma_budget, cfg.dt, obj_plants)
+    ok, res.certificate, _ = _accept(res.K, p, eps, rho, cfg.gamma_budget, cfg.dt, obj_plants)
+    res.gamma = res.certificate.gamma if res.certificate is not None and res.certificate.feasible else None
     res.certified = ok
     if not ok:
         res.reason, res.K = "final gains failed certification", None
-    res.grad_time = float(np.mean(g_times[1:])) if len(g_times) > 1 else float(g_times[0])
+    # Timings of this call only (a resumed call may have computed no gradient: NaN).
+    res.grad_time = (float(np.mean(g_times[1:])) if len(g_times) > 1
+                     else float(g_times[0]) if g_times else float("nan"))
     res.step_time = float(np.mean(s_times[1:-1])) if len(s_times) > 2 else float(s_times[0])
     return res

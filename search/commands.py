@@ -16,7 +16,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from jaxsusp.errors import InputError
-from jaxsusp.io import prepare_out_dir
+from jaxsusp.io import prepare_out_dir, refuse_on_resume, run_lock, track_given
 from jaxsusp.parsing import number_type, optional_number_type, parse_assignments
 
 DEFAULT_OUT = "results/search"
@@ -67,6 +67,7 @@ def register_search(sub) -> None:
     p.add_argument("--resume", metavar="DIR", help="continue the run checkpointed in DIR")
     p.add_argument("--overwrite", action="store_true", help="start afresh in a DIR that holds a run")
     _common(p)
+    track_given(p)  # --resume refuses the options that would change the run
     p.set_defaults(func=run_search_cmd)
 
 
@@ -130,32 +131,49 @@ def _progress_bar(total_evals: int, done: int, desc: str):
     return tqdm(total=total_evals, initial=done, desc=desc, unit="eval", file=sys.stderr, dynamic_ncols=True)
 
 
+#: Options a resumed search accepts: they change how it is computed or shown, not its result
+#: (``--generations`` extends it).  Every other option given with ``--resume`` is refused.
+RESUME_ALLOWED = ("--out", "--generations", "--workers", "--executor", "--scheduler", "--json")
+
+
 def run_search_cmd(args: argparse.Namespace) -> int:
+    from .checkpoint import load_checkpoint
+
+    if args.resume:
+        refuse_on_resume(args, RESUME_ALLOWED)
+        if args.out and Path(args.out) != Path(args.resume):
+            raise InputError("--out and --resume name different directories: give one")
+        if not Path(args.resume).is_dir():
+            raise InputError(f"--resume {args.resume}: no such directory")
+    out = Path(args.resume or args.out or DEFAULT_OUT)
+    cfg = _config(args)
+    prepare_out_dir(out, "--resume" if args.resume else "--out")
+    with run_lock(out, "--resume" if args.resume else "--out"):
+        if args.resume:
+            saved = int(load_checkpoint(out)["config"]["generations"])
+            if args.generations is not None and args.generations < saved:
+                raise InputError(f"--generations {args.generations} is fewer than the run's own {saved}: "
+                                 "a resumed run can only be extended")
+            cfg.generations = args.generations or saved
+        elif not args.overwrite and (out / "checkpoint.json").exists():
+            raise InputError(f"{out} already holds a run: use --resume {out}, --overwrite or another --out")
+        return _search_in(out, cfg, args)
+
+
+def _search_in(out: Path, cfg, args: argparse.Namespace) -> int:
+    """The search command's work, in the locked run directory ``out``."""
     from jaxsusp.io import nan_to_none, write_atomic, write_json
 
-    from .checkpoint import load_checkpoint
     from .ga import run_search
     from .validation import (baselines, choose_best, markdown, plot_front, scenario_markdown, table_rows,
                              validate_front)
 
-    if args.resume and args.out and Path(args.out) != Path(args.resume):
-        raise InputError("--out and --resume name different directories: give one")
-    out = Path(args.resume or args.out or DEFAULT_OUT)
-    cfg = _config(args)
-    start, total = 0, cfg.generations
-    if args.resume:
-        state = load_checkpoint(out)
-        start = int(state["generation"])
-        saved = int(state["config"]["generations"])
-        if args.generations is not None and args.generations < saved:
-            raise InputError(f"--generations {args.generations} is fewer than the run's own {saved}: "
-                             "a resumed run can only be extended")
-        cfg.generations = total = args.generations or saved
-    elif not args.overwrite and (out / "checkpoint.json").exists():
-        raise InputError(f"{out} already holds a run: use --resume {out}, --overwrite or another --out")
-    prepare_out_dir(out)
     started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    bar = _progress_bar(total * cfg.population, start * cfg.population, "search")
+    bar = None
+
+    def start(cfg, gen):  # after the checkpoint's state is restored: no bar before its errors
+        nonlocal bar
+        bar = _progress_bar(cfg.generations * cfg.population, gen * cfg.population, "search")
 
     def update(gen, records):
         ok = [r for r in records if r["status"] == "ok"]
@@ -164,9 +182,11 @@ def run_search_cmd(args: argparse.Namespace) -> int:
 
     try:
         res = run_search(cfg, out, resume=bool(args.resume), progress=update, executor=args.executor,
-                         scheduler=args.scheduler, workers=args.workers, on_solved=lambda *a: bar.update(1))
+                         scheduler=args.scheduler, workers=args.workers, on_solved=lambda *a: bar.update(1),
+                         on_start=start)
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
     cfg = res.config
     train, valid = cfg.setup(), (cfg.validation_setup() if cfg.validation else None)
     base = baselines(train, valid)
@@ -237,19 +257,20 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
         options["delta"] = args.delta
     pareto = read_pareto_csv(args.search) if args.search else None
     out = prepare_out_dir(Path(args.out))
-    bar = _progress_bar(len(eps) * len(log_rho), 0, "grid")
-    with SolvePool(args.executor, args.workers, args.scheduler, args.time_limit,
-                   warm_module="jaxsusp.synthesis") as pool:
-        records = run_grid(eps, log_rho, pool, setup, out / "grid.csv", options=options,
-                           on_solved=lambda *a: bar.update(1))
-    bar.close()
-    png = plot_grid(records, eps, log_rho, out / "grid.png", pareto,
-                    title=f"design space on scenario set {setup.scenario_set().name}")
-    from .grid_dataset import write_grid_dataset
+    with run_lock(out):
+        bar = _progress_bar(len(eps) * len(log_rho), 0, "grid")
+        with SolvePool(args.executor, args.workers, args.scheduler, args.time_limit,
+                       warm_module="jaxsusp.synthesis") as pool:
+            records = run_grid(eps, log_rho, pool, setup, out / "grid.csv", options=options,
+                               on_solved=lambda *a: bar.update(1))
+        bar.close()
+        png = plot_grid(records, eps, log_rho, out / "grid.png", pareto,
+                        title=f"design space on scenario set {setup.scenario_set().name}")
+        from .grid_dataset import write_grid_dataset
 
-    nc = write_grid_dataset(records, eps, log_rho, out / "grid.nc", {
-        "scenario_set": setup.scenario_set().name, "objectives": args.objectives,
-        "delta": options.get("delta", "default")})
+        nc = write_grid_dataset(records, eps, log_rho, out / "grid.nc", {
+            "scenario_set": setup.scenario_set().name, "objectives": args.objectives,
+            "delta": options.get("delta", "default")})
     counts: dict[str, int] = {}
     for r in records:
         counts[r["status"]] = counts.get(r["status"], 0) + 1

@@ -213,12 +213,14 @@ def _state(cfg, algo, records, gen) -> dict:
 def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: SolvePool | None = None,
                synth=synthesize, resume: bool = False, progress=None, stop_after: int | None = None,
                executor: str = "local", scheduler: str | None = None, workers: int | None = None,
-               on_solved=None) -> SearchResult:
+               on_solved=None, on_start=None) -> SearchResult:
     """Run (or, with ``resume``, continue) a search; checkpoint each generation in ``out_dir``.
 
     ``pool``: a started :class:`SolvePool` (else one is made from ``executor``, ``scheduler``,
     ``workers``).  ``synth``: the synthesis function (see :mod:`search.evaluate`).  On resume
     the saved configuration is used, except ``generations``, taken from ``cfg`` when larger.
+    ``on_start(cfg, gen)`` is called once the state is restored (or made) and before the first
+    solve — a progress bar drawn there never precedes an error of the checkpoint;
     ``progress(gen, records)`` is called after each generation, ``on_solved()`` after each
     solve; ``stop_after`` ends the run after that many generations in this call (tests).
     """
@@ -243,6 +245,8 @@ def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: Solve
     if own and gen < cfg.generations:
         pool = SolvePool(executor, workers, scheduler, cfg.time_limit, warm_module="jaxsusp.synthesis").__enter__()
     try:
+        if on_start is not None:
+            on_start(cfg, gen)
         done_here = 0
         while gen < cfg.generations and (stop_after is None or done_here < stop_after):
             recs = _generation(algo, pool, cfg, synth, gen, on_solved)

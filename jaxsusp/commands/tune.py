@@ -2,11 +2,16 @@
 [--objective wk|rms] [--gamma-budget G] [--steps N] [--out DIR] [--json]``: certified tuning.
 
 ``--json`` prints one object: K1, K2, certified, gamma (from :func:`jaxsusp.synthesis.certify`
-on the final gains, not from the tuner), ``before`` and ``after`` metrics on road (25), and the
-train/validation table.  DIR (default ``results/tune/run``) gets ``gains.json`` (only when the
-final gains are certified), ``loss.png``, ``validation.csv``, ``validation.md`` and
-``history.csv``.  A start that does not certify is a result (exit 0, ``"certified": false``);
-bad input exits 2 before any work.
+on the final gains — tune's final check, not the loop's bookkeeping), ``before`` and ``after``
+metrics on road (25), and the train/validation table.  DIR (default ``results/tune/run``) gets
+``gains.json`` (only when the final gains are certified), ``loss.png``, ``validation.csv``,
+``validation.md`` and ``history.csv``.  A start that does not certify is a result (exit 0,
+``"certified": false``); bad input exits 2 before any work.
+
+While it runs, DIR holds ``tune_checkpoint.json`` (:mod:`jaxsusp.tune_checkpoint`, rewritten
+after every step, removed when the run is finished) and a lock: ``jaxsusp tune --resume DIR``
+continues an interrupted run exactly as it was configured (only ``--out DIR``, ``--json`` and
+``--no-progress`` may be given with it); a second run into DIR is refused while one runs.
 """
 
 from __future__ import annotations
@@ -14,9 +19,12 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from ..io import given_options, track_given
 from ..parsing import number_type
 
 DEFAULT_OUT = "results/tune/run"
+#: Options a resumed run accepts (they change neither the tuning nor its files' contents).
+RESUME_ALLOWED = ("--out", "--json", "--no-progress")
 #: Metrics of the before/after tables.
 METRICS = ("wk_rms_accel", "rms_accel", "max_voltage", "saturation_fraction", "cert_violation",
            "max_force", "max_deflection", "rms_tyre_ratio", "valid")
@@ -29,9 +37,9 @@ def register(subparsers) -> None:
 
     d, w = TuneConfig(0.5, 1.0), Weights()
     ps = subparsers.add_parser("tune", help="gradient tuning of K1, K2 that stays LMI-certified")
-    ps.add_argument("--from", dest="start", required=True, help="paper24|paper26|paper27 or a gains file")
-    ps.add_argument("--eps", required=True, type=number_type("--eps"), help="saturation sector, in (0, 1)")
-    ps.add_argument("--rho", required=True, type=number_type("--rho"), help="ellipsoid level rho_p > 0")
+    ps.add_argument("--from", dest="start", help="paper24|paper26|paper27 or a gains file (required unless --resume)")
+    ps.add_argument("--eps", type=number_type("--eps"), help="saturation sector, in (0, 1) (required unless --resume)")
+    ps.add_argument("--rho", type=number_type("--rho"), help="ellipsoid level rho_p > 0 (required unless --resume)")
     ps.add_argument("--steps", type=number_type("--steps", lo=0, integer=True), default=d.steps)
     ps.add_argument("--scenarios", metavar="NAME|FILE",
                     help="training scenario set: train | validation | a JSON/TOML file (default: --roads)")
@@ -52,9 +60,12 @@ def register(subparsers) -> None:
                           ("w-tyre", w.tyre, "tyre load beyond the static load")):
         ps.add_argument(f"--{name}", type=number_type(f"--{name}", lo=0.0), default=v, help=f"weight on {what}")
     ps.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory ({DEFAULT_OUT})")
+    ps.add_argument("--resume", metavar="DIR", help="continue the unfinished run in DIR as it was configured")
+    ps.add_argument("--overwrite", action="store_true", help="start afresh in a DIR that holds an unfinished run")
     ps.add_argument("--no-validate", action="store_true", help="skip the validation table")
     ps.add_argument("--no-progress", action="store_true", help="no progress bar")
     ps.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    track_given(ps)  # --resume refuses the options that would change the run
     ps.set_defaults(func=run)
 
 
@@ -118,32 +129,72 @@ def plot_history(history: list[dict], labels: list[str], path: Path) -> None:
 
 
 def run(args) -> int:
+    from dataclasses import replace
+
+    from ..controllers import load_gains
+    from ..errors import InputError
+    from ..io import prepare_out_dir, refuse_on_resume, run_lock
+    from ..scenarios import load_scenarios
+    from ..synthesis import check_eps_rho
+    from ..tune import TuneConfig
+    from ..tune_checkpoint import TUNE_CHECKPOINT, load_tune_checkpoint
+    from ..tune_loss import Weights
+
+    if args.resume:
+        refuse_on_resume(args, RESUME_ALLOWED)
+        if "--out" in given_options(args) and Path(args.out) != Path(args.resume):
+            raise InputError("--out and --resume name different directories: give one")
+        if not Path(args.resume).is_dir():
+            raise InputError(f"--resume {args.resume}: no such directory")
+        out = prepare_out_dir(args.resume, "--resume")
+        with run_lock(out, "--resume"):
+            ck = load_tune_checkpoint(out)
+            return _tune_in(out, ck["cfg"], ck["K0"], ck["from"], ck["valid"], args, ck)
+    missing = [o for o, v in (("--from", args.start), ("--eps", args.eps), ("--rho", args.rho)) if v is None]
+    if missing:
+        raise InputError(f"the following arguments are required: {', '.join(missing)} (or --resume DIR)")
+    eps, rho = check_eps_rho(args.eps, args.rho)
+    K0 = load_gains(args.start)
+    cfg = TuneConfig(eps, rho, steps=args.steps, lr=args.lr, gamma_budget=args.gamma_budget,
+                     scenarios=args.scenarios, roads=args.roads, duration=args.duration, objective=args.objective,
+                     weights=Weights(args.w_sat, args.w_cert, args.w_defl, args.w_tyre))
+    cfg = replace(cfg, scenarios=cfg.scenario_set())  # TuneConfig alone decides --scenarios or --roads
+    valid = None if args.no_validate else load_scenarios(args.validation)
+    out = prepare_out_dir(args.out)
+    with run_lock(out):
+        if not args.overwrite and (out / TUNE_CHECKPOINT).exists():
+            raise InputError(f"{out} holds an unfinished tuning run: use --resume {out}, --overwrite or another --out")
+        return _tune_in(out, cfg, K0, args.start, valid, args, None)
+
+
+def _tune_in(out: Path, cfg, K0, start: str, valid, args, ck: dict | None) -> int:
+    """The tune command's work in the locked directory ``out``; ``ck``: the checkpoint resumed."""
     import numpy as np
 
     from ..cli import emit
-    from ..controllers import format_gains, gains_json, load_gains
-    from ..io import nan_to_none, prepare_out_dir, write_atomic, write_csv, write_json
+    from ..controllers import format_gains, gains_json
+    from ..io import nan_to_none, write_atomic, write_csv, write_json
     from ..params import plant_params
     from ..roads import paper_road
-    from ..scenarios import load_scenarios
     from ..simulate import simulate_batch
-    from ..synthesis import certify, check_eps_rho
-    from ..tune import TuneConfig, roads_scenarios, tune
-    from ..tune_loss import Weights
+    from ..tune import tune
+    from ..tune_checkpoint import TUNE_CHECKPOINT, config_data, save_tune_checkpoint
 
-    eps, rho = check_eps_rho(args.eps, args.rho)
-    K0 = load_gains(args.start)
-    train = load_scenarios(args.scenarios) if args.scenarios else roads_scenarios(args.roads, args.duration)
-    valid = None if args.no_validate else load_scenarios(args.validation)
-    out = prepare_out_dir(args.out)
-    cfg = TuneConfig(eps, rho, steps=args.steps, lr=args.lr, gamma_budget=args.gamma_budget,
-                     scenarios=train, objective=args.objective,
-                     weights=Weights(args.w_sat, args.w_cert, args.w_defl, args.w_tyre))
+    eps, rho, train = cfg.eps, cfg.rho, cfg.scenarios
+    if ck is None:
+        saved = {"config": config_data(cfg, train), "start": {"from": start, "K": np.asarray(K0).tolist()},
+                 "validation": None if valid is None else valid.as_dict()}
+        save_tune_checkpoint(out, {**saved, "loop": None})
+    else:
+        saved = {k: ck[k] for k in ("config", "start", "validation")}
     bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps + 1, desc="tune", unit="step", leave=False)
+    def on_start(done):  # after the checkpoint's state is in place: no bar before its errors
+        nonlocal bar
+        if not args.no_progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.steps + 1, initial=done, desc="tune", unit="step", leave=False)
 
     def on_step(k, info):
         if bar is not None:
@@ -151,10 +202,13 @@ def run(args) -> int:
             bar.update(1)
 
     t0 = time.perf_counter()
-    res = tune(K0, cfg, on_step=on_step)
-    if bar is not None:
-        bar.close()
-    result = {"certified": False, "gamma": None, "K1": None, "K2": None, "from": args.start,
+    try:
+        res = tune(K0, cfg, on_step=on_step, on_start=on_start, resume=None if ck is None else ck["loop"],
+                   on_checkpoint=lambda state: save_tune_checkpoint(out, {**saved, "loop": state}))
+    finally:
+        if bar is not None:
+            bar.close()
+    result = {"certified": False, "gamma": None, "K1": None, "K2": None, "from": start,
               "eps": eps, "rho": rho, "gamma_budget": cfg.gamma_budget, "gamma_start": res.gamma0,
               "objective": cfg.objective, "scenarios": train.name, "steps": cfg.steps,
               "accepted": res.accepted, "rejected": res.rejected, "retracted": res.retracted,
@@ -164,18 +218,13 @@ def run(args) -> int:
     K_after = None
     (out / "gains.json").unlink(missing_ok=True)  # a gains file in DIR is always this run's
     if res.certified:
-        # The reported certificate comes from the synthesis module, not the tuning loop.
-        c = certify(res.K[0], res.K[1], eps, rho)
-        if c.feasible:
-            K_after = res.K
-            scope = c.as_dict()
-            result.update(certified=True, gamma=c.gamma, K1=K_after[0].tolist(), K2=K_after[1].tolist(),
-                          certificate_scope={k: scope.get(k) for k in
-                                             ("guaranteed_road_energy", "ellipsoid_in_ts_region")})
-            write_json(out / "gains.json", gains_json(K_after, eps=eps, rho=rho, gamma=c.gamma, certified=True,
-                                                      tuned_from=args.start, gamma_budget=cfg.gamma_budget))
-        else:
-            result["reason"] = f"final gains failed certify ({c.status})"
+        # tune()'s final check is synthesis.certify on these gains: its certificate is reported.
+        c, K_after = res.certificate, res.K
+        scope = c.as_dict()
+        result.update(certified=True, gamma=c.gamma, K1=K_after[0].tolist(), K2=K_after[1].tolist(),
+                      certificate_scope={k: scope.get(k) for k in ("guaranteed_road_energy", "ellipsoid_in_ts_region")})
+        write_json(out / "gains.json", gains_json(K_after, eps=eps, rho=rho, gamma=c.gamma, certified=True,
+                                                  tuned_from=start, gamma_budget=cfg.gamma_budget))
     K_out = K_after if K_after is not None else K0
     m = simulate_batch(plant_params(), np.stack([K0, K_out]), paper_road(), 5.0, eps=eps)
     result["before"] = {k: m.to_dict(0)[k] for k in METRICS}
@@ -192,7 +241,7 @@ def run(args) -> int:
         write_csv(out / "history.csv", cols + [f"ride_{lab}" for lab in res.road_labels],
                   [[h[c] for c in cols] + h["rms"] for h in res.history])
     result["wall_s"] = time.perf_counter() - t0
-    lines = [f"tune from {args.start} at eps={eps:g} rho={rho:g} (gamma budget {cfg.gamma_budget or 'none'}, "
+    lines = [f"tune from {start} at eps={eps:g} rho={rho:g} (gamma budget {cfg.gamma_budget or 'none'}, "
              f"objective {cfg.objective}, scenarios {train.name}): certified={result['certified']}"
              + (f", gamma = {result['gamma']:.4g} (start {res.gamma0:.4g})" if result["certified"]
                 else f" ({result['reason']})"),
@@ -204,5 +253,6 @@ def run(args) -> int:
     if rows:
         lines += ["", markdown(rows)]
     lines.append(f"  files in {out}")
+    (out / TUNE_CHECKPOINT).unlink()  # every result is written: the run is finished
     emit(nan_to_none(result), args.json, text="\n".join(lines))
     return 0
