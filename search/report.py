@@ -291,7 +291,7 @@ def transmissibility_section(chosen: dict | None, ctrls: dict, sine: bool) -> st
     res = transmissibility(p, ctrls, f)
     measured = {}
     if sine and chosen is not None:
-        measured[chosen["label"]] = sine_response(p, ctrls[chosen["label"]], np.geomspace(0.5, 20.0, 12), [0.001, 0.01])
+        measured[chosen["label"]] = sine_response(p, ctrls[chosen["label"]], np.geomspace(0.5, 20.0, 12), [0.001, 0.025])
     png = _png_of(lambda path: plot_bode(f, res["magnitude"], path, measured, mode_marks(p),
                                          title="gains from road displacement"))
     rows = []
@@ -301,7 +301,7 @@ def transmissibility_section(chosen: dict | None, ctrls: dict, sine: bool) -> st
                 rows.append([label, m["kind"], m["natural_hz"], m["damped_hz"], m["decay_rate"], m["damping"]])
     tab = table("modes-table", ["controller", "mode", "natural [Hz]", "damped [Hz]", "decay rate [1/s]", "damping"], rows)
     return figure("transmissibility-figure", png, "linearised at x = 0 (lines) and stepped sines of the chosen "
-                  "design at 1 and 10 mm (markers)") + tab
+                  "design at 1 and 25 mm (markers; open: the run left the model)") + tab
 
 
 def certificate_section(chosen: dict | None, metrics: dict, run_dir: Path, kind: str) -> str:

@@ -97,17 +97,19 @@ def test_bode_json_against_hand_model_and_stepped_sines(capsys):
 
 
 def test_large_amplitude_bends_the_response():
-    """At 10 mm the valve saturates near wheel hop (a fifth of the time or more at 10 Hz): the
-    measured force gain departs from the linear one there (measured: 76 kN/m against 58), while
-    it matches at 1 Hz, where nothing saturates."""
+    """At 25 mm (the amplitude of road (25)'s 1 Hz component) the valve saturates at 4.6 Hz for
+    about half the window, the run staying valid: the measured acceleration gain there departs
+    from the linear one (measured: 1.66 times it), while at 1 Hz, where nothing saturates, the
+    two agree within 2 %."""
     from jaxsusp.commands.bode import transmissibility
 
     p = js.plant_params()
-    res = transmissibility(p, {"paper24": js.make_controller("fuzzy", "paper24")}, [1.0, 10.0], [0.01], [1.0, 10.0])
+    res = transmissibility(p, {"paper24": js.make_controller("fuzzy", "paper24")}, [1.0, 4.6], [0.025], [1.0, 4.6])
     r, lin = res["measured"]["paper24"], res["magnitude"]["paper24"]
+    assert r.valid.all()
     assert r.saturation_fraction[0, 0] == 0 and r.saturation_fraction[0, 1] > 0.2
-    assert abs(r.gains["force"][0, 0] / lin["force"][0] - 1) < 0.01
-    assert abs(r.gains["force"][0, 1] / lin["force"][1] - 1) > 0.1
+    assert abs(r.gains["accel"][0, 0] / lin["accel"][0] - 1) < 0.02
+    assert r.gains["accel"][0, 1] > 1.3 * lin["accel"][1]
 
 
 def test_linearisation_is_the_jacobian_of_the_vector_field():

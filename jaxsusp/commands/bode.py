@@ -31,8 +31,8 @@ def register(sub) -> None:
     p.add_argument("--points", type=number_type("--points", lo=2, hi=100000, integer=True), default=300,
                    help="log-spaced frequencies of the linear curves (default 300)")
     p.add_argument("--freqs", metavar="LIST", help="explicit frequencies [Hz] instead of --f-range/--points")
-    p.add_argument("--amplitudes", default="0.001,0.01", metavar="LIST|none",
-                   help="road amplitudes [m] of the stepped sines (default 0.001,0.01; none: linear only)")
+    p.add_argument("--amplitudes", default="0.001,0.025", metavar="LIST|none",
+                   help="road amplitudes [m] of the stepped sines (default 0.001,0.025; none: linear only)")
     p.add_argument("--sine-freqs", metavar="LIST", help=f"stepped-sine frequencies [Hz] (default {DEFAULT_SINE})")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a plant parameter")
     p.add_argument("--plot", metavar="FILE.png", help="write the transmissibility figure")
