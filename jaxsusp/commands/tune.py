@@ -54,8 +54,8 @@ def register(subparsers) -> None:
     ps.add_argument("--gamma-budget", type=number_type("--gamma-budget", positive=True),
                     help="accept only gains certified with gamma <= G (default: unbounded)")
     ps.add_argument("--lr", type=number_type("--lr", positive=True), default=d.lr, help="peak Adam step")
-    for name, v, what in (("w-sat", w.sat, "saturated share beyond half the envelope's 1 %"),
-                          ("w-cert", w.cert, "share outside the certificate's premises beyond 0.5 %"),
+    for name, v, what in (("w-sat", w.sat, "saturated share beyond half the envelope's 1 %%"),
+                          ("w-cert", w.cert, "share outside the certificate's premises beyond 0.5 %%"),
                           ("w-defl", w.defl, "travel beyond the rattle space"),
                           ("w-tyre", w.tyre, "tyre load beyond the static load")):
         ps.add_argument(f"--{name}", type=number_type(f"--{name}", lo=0.0), default=v, help=f"weight on {what}")
