@@ -40,7 +40,8 @@ INPUTS = ("z_r", "w")
 OUTPUTS = ("accel", "travel", "tyre_load", "force", "voltage")
 OUTPUT_LABELS = {
     "accel": "sprung acceleration [m/s²]", "travel": "suspension travel [m]",
-    "tyre_load": "dynamic tyre load [N]", "force": "actuator force [N]", "voltage": "valve voltage [V]",
+    "tyre_load": "dynamic tyre load [N]", "force": "actuator force [N]",
+    "voltage": "valve voltage, commanded (before the saturation) [V]",
 }
 #: Units of the gain from road displacement to each output.
 GAIN_UNITS = {"accel": "(m/s²)/m", "travel": "m/m", "tyre_load": "N/m", "force": "N/m", "voltage": "V/m"}
