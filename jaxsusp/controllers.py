@@ -132,9 +132,13 @@ def gains_array(K1, K2) -> np.ndarray:
         for v in row:
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
                 raise InputError(f"gains {name} must hold numbers only, got {v!r}")
-            if not math.isfinite(float(v)):
+            try:
+                f = float(v)
+            except OverflowError:  # an integer beyond float range (JSON allows any)
+                f = math.inf
+            if not math.isfinite(f):
                 raise InputError(f"gains {name} must be finite, got {v!r}")
-            vals.append(float(v))
+            vals.append(f)
         out.append(vals)
     return np.array(out, dtype=float)
 
@@ -148,7 +152,10 @@ def load_gains(spec: str) -> np.ndarray:
     would otherwise load like certified ones.  Raises :class:`InputError` for an unknown
     name, a missing, malformed or self-declared uncertified file.
     """
-    return load_gains_and_sector(spec)[0]
+    if spec in PRESETS:
+        return gains_array(PRESETS[spec]["K1"], PRESETS[spec]["K2"])
+    data = _read_gains_file(spec)
+    return gains_array(data["K1"], data["K2"])
 
 
 def _read_gains_file(spec: str) -> dict:

@@ -24,6 +24,8 @@ def parse_number(text, what: str, *, lo: float | None = None, hi: float | None =
         v = float(text)
     except (TypeError, ValueError):
         raise InputError(f"{what}: {text!r} is not a number") from None
+    except OverflowError:  # an integer beyond float range (JSON and TOML allow any)
+        v = math.inf
     if not math.isfinite(v):
         raise InputError(f"{what} must be finite, got {text}")
     if integer:

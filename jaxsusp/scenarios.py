@@ -168,7 +168,7 @@ def load_scenarios(spec: str) -> ScenarioSet:
             data = tomllib.loads(text.decode())
         else:
             data = json.loads(text)
-    except (ValueError, UnicodeDecodeError) as e:
+    except (ValueError, UnicodeDecodeError, RecursionError) as e:
         raise InputError(f"scenario file {spec} is not valid {path.suffix[1:].upper()}: {e}") from None
     if not isinstance(data, dict) or not isinstance(data.get("scenarios"), list) or not data["scenarios"]:
         raise InputError(f"scenario file {spec} needs a non-empty list 'scenarios'")

@@ -154,7 +154,7 @@ def load_tune_checkpoint(run_dir: str | Path) -> dict:
         raise InputError(f"--resume {run_dir}: no {TUNE_CHECKPOINT} in it (nothing to resume)")
     try:
         state = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as e:
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
         raise InputError(f"--resume {run_dir}: {TUNE_CHECKPOINT} cannot be read ({type(e).__name__}: {e})") from None
     if not isinstance(state, dict) or state.get("version") != VERSION or state.get("kind") != "tune":
         got = state.get("version") if isinstance(state, dict) else None

@@ -55,7 +55,7 @@ def load_checkpoint(run_dir: str | Path) -> dict:
         raise InputError(f"--resume {run_dir}: no {CHECKPOINT} in it (nothing to resume)")
     try:
         state = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as e:
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
         raise InputError(f"--resume {run_dir}: {CHECKPOINT} cannot be read ({type(e).__name__}: {e})") from None
     if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
         got = state.get("version") if isinstance(state, dict) else None
@@ -68,9 +68,14 @@ def load_checkpoint(run_dir: str | Path) -> dict:
             or not isinstance(state.get("config"), dict) or not isinstance(state["config"].get("generations"), int):
         raise InputError(f"--resume {run_dir}: {CHECKPOINT} is incomplete or corrupted"
                          + (f" (missing {', '.join(missing)})" if missing else ""))
-    for r in state["records"]:
+    for i, r in enumerate(state["records"]):
+        if not isinstance(r, dict):
+            raise InputError(f"--resume {run_dir}: {CHECKPOINT} record {i} is not an object (corrupted)")
         if r.get("K") is not None:
-            r["K"] = np.asarray(r["K"], dtype=float)
+            try:
+                r["K"] = np.asarray(r["K"], dtype=float).reshape(2, 6)
+            except (TypeError, ValueError):
+                raise InputError(f"--resume {run_dir}: {CHECKPOINT} record {i} has no (2, 6) gains (corrupted)") from None
     return state
 
 
