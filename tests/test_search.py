@@ -248,3 +248,40 @@ def test_checkpoint_is_data_and_resume_keeps_the_runs_own_length(pool, uninterru
     resumed = run_search(SearchConfig(**{**cfg, "generations": 1}), tmp_path, pool=pool, synth=fake_synth, resume=True)
     assert resumed.generations_done == 2
     assert _key(resumed.records) == _key(uninterrupted[0].records[:12])
+
+
+def stiff_synth(eps, rho, **options):
+    """ε > 0.5: paper24 with a spool gain of −4e7 (a closed-loop pole near −1.3e7 s⁻¹, beyond
+    RK4 at any practical step); otherwise fake_synth's designs."""
+    if eps <= 0.5:
+        return fake_synth(eps, rho, **options)
+    K = K24.copy()
+    K[:, 5] = -4e7
+    return {**_ok(eps, rho, 1.0), "K": K}
+
+
+def test_search_with_stiff_implicit_matches_radau(pool):
+    """With stiff="implicit" the stiff designs of a search are simulated, not dropped: their
+    recorded mean RMS acceleration over the scenario set equals the mean of scipy's Radau
+    runs of the same gains; with stiff="flag" the same designs are invalid, saying why."""
+    from jaxsusp.params import plant_params
+    from jaxsusp.reference import reference_simulate
+    from jaxsusp.scenarios import load_scenarios
+
+    cfg = {**CFG, "generations": 1, "population": 4, "validation": None, "seed": 3}
+    implicit = run_search(SearchConfig(**cfg, stiff="implicit"), None, pool=pool, synth=stiff_synth).records
+    flagged = run_search(SearchConfig(**cfg, stiff="flag"), None, pool=pool, synth=stiff_synth).records
+    stiff = [i for i, r in enumerate(implicit) if r["eps"] > 0.5 and r["rho"] <= 1.0]
+    assert stiff and len(stiff) < len(implicit), [(r["eps"], r["rho"]) for r in implicit]
+    K = stiff_synth(0.9, 1e-5)["K"]
+    refs = []
+    for sc in load_scenarios(SCENARIOS).scenarios:
+        ref, _ = reference_simulate(plant_params(dict(sc.plant)), "fuzzy", K, sc.road.build(), sc.duration,
+                                    method="Radau", rtol=1e-8, atol=1e-10)
+        refs.append(ref["rms_accel"])
+    for i in stiff:
+        assert implicit[i]["status"] in ("ok", "constrained"), implicit[i]["reason"]
+        assert implicit[i]["rms_accel"] == pytest.approx(np.mean(refs), rel=5e-3)
+        assert flagged[i]["status"] == "invalid" and "stiff" in flagged[i]["reason"]
+    for i in set(range(len(implicit))) - set(stiff):  # the others are the same either way
+        assert implicit[i]["status"] == flagged[i]["status"]
