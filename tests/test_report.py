@@ -12,6 +12,7 @@ from html.parser import HTMLParser
 import pytest
 
 from jaxsusp.cli import main
+from search.grid import STATUS_CODES
 from search.report import SECTIONS, TOP
 
 SCENARIOS = os.path.join(os.path.dirname(__file__), "data", "short_scenarios.json")
@@ -122,3 +123,34 @@ def test_report_bad_input_is_status_2(tmp_path, capsys):
     assert main(["report", str(tmp_path), "--out", str(tmp_path / "page.txt")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(e.startswith("jaxsusp: error:") for e in err)
+
+
+def test_grid_writes_a_labelled_dataset_and_its_report(tmp_path, capsys):
+    """grid.nc read back with xarray against grid.csv read with the csv module, cell by cell;
+    the report of the grid run has every section."""
+    import numpy as np
+    import xarray as xr
+
+    out = tmp_path / "grid"
+    assert main(["grid", "--n-eps", "2", "--n-rho", "1", "--log-rho-range", "-5", "-5", "--scenarios", SCENARIOS,
+                 "--out", str(out), "--workers", "1", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["netcdf"] == str(out / "grid.nc")
+    with (out / "grid.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    with xr.open_dataset(out / "grid.nc", engine="scipy") as ds:
+        assert ds.sizes["eps"] == 2 and ds.sizes["rho_p"] == 1 and ds.sizes["scenario"] == 2
+        for i, r in enumerate(rows):  # ε varies slowest in grid.csv
+            cell = ds.isel(eps=i, rho_p=0)
+            assert float(cell.eps) == pytest.approx(float(r["eps"]))
+            assert float(cell.rho_p) == pytest.approx(float(r["rho"]))
+            assert float(cell.gamma) == pytest.approx(float(r["gamma"]), nan_ok=True)
+            if r["status"] in ("ok", "constrained"):
+                assert float(cell.wk_rms_accel) == pytest.approx(float(r["wk_rms_accel"]))
+                np.testing.assert_allclose(cell.K.values[0], [float(r[f"K1_{j}"]) for j in range(1, 7)])
+            assert int(cell.status) == STATUS_CODES[r["status"]]
+    assert main(["report", str(out), "--no-sine", "--json"]) == 0
+    page = Page()
+    page.feed((out / "report.html").read_text())
+    for sid, _ in SECTIONS:
+        assert page.ids.get(sid) == "section", sid
+    assert page.ids.get("heatmap-figure") == "figure"
