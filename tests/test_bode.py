@@ -131,6 +131,11 @@ def test_linearisation_is_the_jacobian_of_the_vector_field():
     h1 = (3600.0 - math.sqrt(PS)) / 800.0
     np.testing.assert_allclose(closed_loop(p, js.FuzzyPDC(jnp.asarray(K))).A, h1 * v1.A + (1 - h1) * v2.A,
                                rtol=1e-12, atol=1e-6)
+    # The two inputs give the same road: from z_r the response is jω times that from w = ż_r.
+    sys = closed_loop(p, js.make_controller("fuzzy", "paper24"))
+    w = 2 * np.pi * np.array(FREQS)
+    gz, gw = (np.asarray(control.frequency_response(sys[:, i], w).complex).reshape(5, -1) for i in (0, 1))
+    np.testing.assert_allclose(gz, 1j * w * gw, rtol=1e-9)
     assert closed_loop(p, js.Passive()).input_labels == ["z_r", "w"]
     assert closed_loop(p, js.Passive()).output_labels == list(OUTPUTS)
 
