@@ -45,6 +45,8 @@ OUTPUT_LABELS = {
 }
 #: Units of the gain from road displacement to each output.
 GAIN_UNITS = {"accel": "(m/s²)/m", "travel": "m/m", "tyre_load": "N/m", "force": "N/m", "voltage": "V/m"}
+#: Modes faster than this [Hz] are classed as the actuator's (see :func:`modes`).
+ACTUATOR_HZ = 30.0
 STATES6 = ("x1_travel", "x2_tyre", "x3_vs", "x4_vu", "x5_force", "x6_spool")
 
 
@@ -142,9 +144,11 @@ class Mode(NamedTuple):
 def modes(sys) -> list[Mode]:
     """Modes of a linearised loop, slowest first, each classed by its eigenvector.
 
-    The two slowest mechanical modes are told apart by where they move: a body mode moves the
-    sprung mass more than the wheel (|ż_s| > |ż_u| in its eigenvector), a wheel-hop mode the
-    opposite; modes faster than 200 Hz are the actuator's (spool, hydraulics).
+    Modes below 30 Hz are told apart by where they move: a body mode moves the sprung mass
+    more than the wheel (|ż_s| > |ż_u| in its eigenvector), a wheel-hop mode the opposite.
+    Faster modes are the actuator's (spool, hydraulics): wheel hop lies at 9–10 Hz for the
+    baselines and the paper's gains and reached 14 Hz for the stiffest searched design seen,
+    which also had a real pole at 65 Hz that is no wheel motion.
     """
     lam, vec = np.linalg.eig(np.asarray(sys.A, float))
     out = []
@@ -153,7 +157,7 @@ def modes(sys) -> list[Mode]:
         if l.imag < 0:
             continue
         mag = abs(l)
-        if mag / (2 * np.pi) > 200.0:
+        if mag / (2 * np.pi) > ACTUATOR_HZ:
             kind = "actuator"
         else:
             kind = "body" if abs(vec[2, j]) > abs(vec[3, j]) else "wheel hop"

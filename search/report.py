@@ -313,11 +313,14 @@ def certificate_section(chosen: dict | None, metrics: dict, run_dir: Path, kind:
     d = c.as_dict()
     rows = [["certified (eigenvalues of the assembled LMIs checked)", c.feasible], ["ε", chosen["eps"]],
             ["ρ_p", chosen["rho"]],
-            ["γ: smallest L2 gain (w to sprung acceleration) the LMIs certify for these gains", d.get("gamma")],
-            [f"γ recorded in {chosen['source'].split(':')[0]} (the synthesis' own bound)", chosen.get("gamma")],
-            ["guaranteed road energy ρ_p/γ² [m²/s]", d.get("guaranteed_road_energy")],
-            ["ρ_p·Q₅₅ [N²] (force bound on the ellipsoid, squared)", d.get("ellipsoid_q55")],
-            ["ellipsoid inside the ±800 N T-S region", d.get("ellipsoid_in_ts_region")]]
+            ["γ: smallest L2 gain (w to sprung acceleration) the LMIs certify for these gains",
+             d.get("gamma") if c.feasible else None]]
+    if not c.feasible:  # say why, rather than show an unverified γ
+        rows.append(["certify status", f"{d.get('status')}: {d.get('reason') or 'no verified certificate'}"])
+    rows += [[f"γ recorded in {chosen['source'].split(':')[0]} (the synthesis' own bound)", chosen.get("gamma")],
+             ["guaranteed road energy ρ_p/γ² [m²/s]", d.get("guaranteed_road_energy")],
+             ["ρ_p·Q₅₅ [N²] (force bound on the ellipsoid, squared)", d.get("ellipsoid_q55")],
+             ["ellipsoid inside the ±800 N T-S region", d.get("ellipsoid_in_ts_region")]]
     m = metrics.get(chosen["label"], {})
     measured = [["road (25), 5 s: road energy ‖ż_r‖₂² [m²/s]", m.get("road_energy")],
                 ["road (25): share outside the premises (|F_a| > 800 N or |u| > u_lim/ε)", m.get("cert_violation")],
