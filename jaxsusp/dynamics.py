@@ -60,6 +60,14 @@ def vector_field(m: PlantMatrices, ctrl: Controller, x: Float[Array, "6"], w) ->
     return m.A0 @ x + nonlinear + m.b1 * w + m.b2 * u
 
 
+def nonlinear_rows(ctrl: Controller) -> tuple[int, ...] | None:
+    """Rows of ẋ that are not A(0)·x + B1·w for a valve controller: the f·x6 term (row 5)
+    and the valve voltage (row 6), so ∂ẋ/∂x = A(0) plus those rows (an implicit step then
+    solves a low-rank update, :class:`jaxsusp.solvers.LowRankJacobian`).  None for the
+    ideal-force baselines, whose force replaces x5 in every row."""
+    return None if isinstance(ctrl, IdealForce) else (4, 5)
+
+
 class Sample(NamedTuple):
     """Outputs at one sample instant (scalars, or arrays of any shape under vmap)."""
 

@@ -4,7 +4,8 @@
 from x(0) = 0 over n_steps sample intervals of ``dt`` [s] and folds the sample at each
 t_k = k·dt (k = 1…n) into ``observer`` (:class:`jaxsusp.metrics.Observer`): the metrics
 accumulator for simulation, a loss for tuning.  The integrator is data
-(:mod:`jaxsusp.solvers`): fixed-step RK4 or a diffrax adaptive solver.  Pure and
+(:mod:`jaxsusp.solvers`): fixed-step RK4, fixed-step Rosenbrock (ROS2, for stiff gain sets)
+or a diffrax adaptive solver.  Pure and
 vmap-friendly: batching (over gains, roads, plants) is added from outside with ``jax.vmap``,
 and the host-side scheduler (:mod:`jaxsusp.simulate`) groups, pads, chunks and shards.
 """
@@ -18,11 +19,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .controllers import Controller
-from .dynamics import Sample, observe, plant_matrices, vector_field
+from .dynamics import Sample, nonlinear_rows, observe, plant_matrices, vector_field
 from .metrics import FLAG_STEP_FAILURE, Observer
 from .params import PlantParams
 from .roads import Phasors, Road, half_step_rotation, road_input, velocity_from_phasors
-from .solvers import RK4, Adaptive, diffrax_solver, rk4_step
+from .solvers import RK4, Adaptive, LowRankJacobian, Rosenbrock, diffrax_solver, rk4_step, ros2_step
 
 
 class Trajectory(NamedTuple):
@@ -33,13 +34,13 @@ class Trajectory(NamedTuple):
     sample: Sample
 
 
-def rollout(plant: PlantParams, controller: Controller, road: Road, solver: RK4 | Adaptive,
+def rollout(plant: PlantParams, controller: Controller, road: Road, solver: RK4 | Rosenbrock | Adaptive,
             observer: Observer, n_steps: int, dt: float, record: bool = False,
             checkpoint_block: int | None = None):
     """(observer result, :class:`Trajectory` or None) of one run from x(0) = 0.
 
     ``n_steps`` samples at ``dt`` [s].  ``record`` keeps the states and samples.
-    ``checkpoint_block`` (RK4 only, must divide ``n_steps``): integrate in
+    ``checkpoint_block`` (fixed-step solvers only, must divide ``n_steps``): integrate in
     ``jax.checkpoint``-ed blocks of that many samples, so that reverse-mode memory grows like
     n/block + block instead of n (tuning uses ~sqrt(n)).  No stability check is made here:
     the caller chooses the solver (:func:`jaxsusp.stepsize.substeps_for`).
@@ -52,32 +53,38 @@ def rollout(plant: PlantParams, controller: Controller, road: Road, solver: RK4 
     def sample(x, t):
         return observe(m, controller, road, x, t)
 
-    if isinstance(solver, RK4):
-        acc, ys = _rk4_scan(field, sample, road, solver.substeps, observer, n_steps, dt, record,
-                            checkpoint_block)
+    if isinstance(solver, (RK4, Rosenbrock)):
+        rows = nonlinear_rows(controller)
+        jac = (LowRankJacobian.build(m.A0, dt / solver.substeps, rows)
+               if isinstance(solver, Rosenbrock) and rows is not None else None)
+        acc, ys = _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
+                                   checkpoint_block, jac)
         result = observer.finalize(acc, n_steps)
         xs, samples = ys if record else (None, None)
     elif isinstance(solver, Adaptive):
         if checkpoint_block is not None:
-            raise ValueError("checkpoint_block applies to RK4 only")
+            raise ValueError("checkpoint_block applies to the fixed-step solvers only")
         xs, samples, failed = _adaptive_solve(field, sample, road, solver, n_steps, dt)
         acc = jax.lax.scan(lambda a, s: (observer.update(a, s), None), observer.init(), samples)[0]
         result = observer.finalize(acc, n_steps, jnp.where(failed, FLAG_STEP_FAILURE, 0))
     else:
-        raise TypeError(f"unknown solver {solver!r}: use jaxsusp.solvers.RK4 or Adaptive")
+        raise TypeError(f"unknown solver {solver!r}: use jaxsusp.solvers.RK4, Rosenbrock or Adaptive")
     if not record:
         return result, None
     return result, Trajectory(dt * jnp.arange(1, n_steps + 1), xs, samples)
 
 
-def _rk4_scan(field, sample, road, substeps, observer, n_steps, dt, record, block):
-    """Scan over sample intervals, ``substeps`` RK4 steps each.  The road velocity at a step's
-    end is carried into the next step (it is the next step's start), and within an interval
-    the sinusoids' phasors are rotated by half steps (:class:`jaxsusp.roads.Phasors`)."""
+def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record, block, jac=None):
+    """Scan over sample intervals, ``solver.substeps`` fixed steps each (RK4 or ROS2).  The
+    road velocity at a step's end is carried into the next step (it is the next step's start),
+    and within an interval the sinusoids' phasors are rotated by half steps
+    (:class:`jaxsusp.roads.Phasors`)."""
+    substeps = solver.substeps
     static = isinstance(substeps, int)
     h = dt / substeps
     unroll = {"unroll": min(substeps, 8)} if static else {}
     rot = half_step_rotation(road, h)
+    rk4 = isinstance(solver, RK4)
 
     def interval(carry, _):
         k, x, w, acc = carry
@@ -88,8 +95,10 @@ def _rk4_scan(field, sample, road, substeps, observer, n_steps, dt, record, bloc
             t = t0 + j * h
             zm = z.rotate(rot)
             z1 = zm.rotate(rot)
-            wm = velocity_from_phasors(road, zm, t + 0.5 * h)
             w1 = velocity_from_phasors(road, z1, t + h)
+            if not rk4:
+                return ros2_step(field, x, h, w, w1, jac), w1, z1
+            wm = velocity_from_phasors(road, zm, t + 0.5 * h)
             return rk4_step(field, x, h, w, wm, w1), w1, z1
 
         x, w, _ = jax.lax.fori_loop(0, substeps, body, (x, w, Phasors.at(road, t0)), **unroll)

@@ -4,9 +4,12 @@ Both call the one engine, :func:`jaxsusp.rollout.rollout`, with the metrics obse
 module is the host-side scheduler around it:
 
 * the solver per gain set: RK4 at ``dt / substeps``, the substep count from the closed-loop
-  spectra (:mod:`jaxsusp.stepsize`); gain sets too stiff for
-  :data:`~jaxsusp.stepsize.MAX_SUBSTEPS` go to the implicit :class:`~jaxsusp.solvers.Adaptive`
-  solver, or come back flagged with ``stiff="flag"``;
+  spectra (:mod:`jaxsusp.stepsize`); gain sets that would need more than
+  :data:`RK4_SUBSTEP_LIMIT` RK4 substeps (or are too stiff for
+  :data:`~jaxsusp.stepsize.MAX_SUBSTEPS`) go to the fixed-step implicit
+  :class:`~jaxsusp.solvers.Rosenbrock` path, whose cost per member is bounded (a few times an
+  ordinary member's), or to diffrax's Kvaerno5 with ``stiff="adaptive"``, or come back
+  flagged with ``stiff="flag"``; :func:`solver_histogram` counts the members per path;
 * a batch is split into groups of equal substep count, each group one ``jit(vmap(rollout))``
   call, padded to a bucket size so that a genetic algorithm's varying group sizes reuse
   compiled code, cut into chunks, and sharded over the local devices (on a CPU, one XLA host
@@ -33,10 +36,20 @@ from .metrics import (
 from .params import PlantParams
 from .roads import Road
 from .rollout import Trajectory, rollout
-from .solvers import RK4, Adaptive
+from .solvers import RK4, Adaptive, Rosenbrock
 from .stepsize import substeps_for
 
-__all__ = ["simulate", "simulate_batch", "substeps_of", "Trajectory"]
+__all__ = ["simulate", "simulate_batch", "substeps_of", "solver_histogram", "Trajectory"]
+
+#: RK4 substep counts above this go to the Rosenbrock path.  Measured (experiments/
+#: bench_sim.py, 256 members, road (25)): RK4 at 24 substeps costs ~10× RK4 at 3 (the
+#: median design's count), ROS2 at 16 substeps ~6×; beyond 24, RK4 would break the bound of
+#: 10× the median member that a batch promises.
+RK4_SUBSTEP_LIMIT = 24
+#: ROS2 substeps per sample interval on the stiff path: 62.5 µs steps.  Measured against
+#: scipy (5 s of road (25)): RMS acceleration within 6e-6 for paper26/paper27 (RK4 gets
+#: 1e-9), and within 1e-6 of Radau for a spool gain of −4e7 (pole −1.3e7 s⁻¹).
+ROSENBROCK_SUBSTEPS = 16
 
 
 @partial(jax.jit, static_argnames=("solver", "n_steps", "dt", "record"))
@@ -63,16 +76,57 @@ def simulate(
     """Simulate one controller on one road from x(0) = 0.
 
     Returns scalar :class:`Metrics` and, with ``record=True``, the :class:`Trajectory` on the
-    grid t_k = k·dt.  ``substeps`` overrides the automatic choice; gains too stiff for the
-    fixed-step path are integrated by the implicit adaptive solver instead.
+    grid t_k = k·dt.  ``substeps`` (> 0) forces RK4 with that many substeps; otherwise gains
+    too stiff for RK4 within :data:`RK4_SUBSTEP_LIMIT` substeps take the Rosenbrock path, as
+    in :func:`simulate_batch`.
     """
     require_x64()
     n = check_horizon(duration, dt)
     sub = substeps_of(p, ctrl, dt) if substeps is None else int(substeps)
     if sub < 0:
         return flagged_metrics((), FLAG_UNSTABLE), None
-    solver = RK4(sub) if sub > 0 else Adaptive()
+    explicit = substeps is not None and sub > 0
+    solver = RK4(sub) if explicit else _solver(int(_route(np.array([sub]), "implicit")[0]))
     return _run_one(p, ctrl, road, solver, n, float(dt), bool(record))
+
+
+#: Route codes of :func:`_route`, beside RK4's substep count (> 0).
+_ROS2, _ADAPTIVE, _FLAGGED = -100, -200, -300
+
+
+def _route(sub: np.ndarray, stiff: str) -> np.ndarray:
+    """Per member: its RK4 substep count, or ``_ROS2``/``_ADAPTIVE``; ``_FLAGGED`` for the
+    unstable and non-finite (sub < 0) and, with ``stiff="flag"``, the stiff."""
+    stiff_ = (sub == 0) | (sub > RK4_SUBSTEP_LIMIT)
+    code = {"implicit": _ROS2, "adaptive": _ADAPTIVE, "flag": _FLAGGED}[stiff]
+    return np.where(sub < 0, _FLAGGED, np.where(stiff_, code, sub))
+
+
+def _solver(route: int):
+    if route == _ROS2:
+        return Rosenbrock(ROSENBROCK_SUBSTEPS)
+    if route == _ADAPTIVE:
+        return Adaptive()
+    return RK4(int(route))
+
+
+def solver_histogram(p: PlantParams, K: Float[Array, "N 2 6"], dt: float = DEFAULT_DT,
+                     plant_batched: bool = False, stiff: str = "implicit") -> dict[str, int]:
+    """How :func:`simulate_batch` would integrate N gain sets: counts per path, e.g.
+    ``{"rk4x3": 4000, "rk4x12": 90, "ros2x16": 6, "unstable": 2}`` (``rk4xS``: RK4 with S
+    substeps per sample; ``ros2xS``: the stiff path; ``adaptive``: Kvaerno5; ``unstable``,
+    ``nonfinite``, ``too_stiff``: flagged, not integrated)."""
+    K = np.asarray(K, dtype=float)
+    sub = batch_substeps(p, K, dt, plant_batched)
+    route = _route(sub, stiff)
+    finite = np.all(np.isfinite(K), axis=(1, 2))
+    fixed = {_ROS2: f"ros2x{ROSENBROCK_SUBSTEPS}", _ADAPTIVE: "adaptive", _FLAGGED: "too_stiff"}
+    names = ["nonfinite" if not ok else "unstable" if s < 0 else fixed.get(int(r), f"rk4x{r}")
+             for ok, s, r in zip(finite, sub, route)]
+    keys, counts = np.unique(names, return_counts=True)
+    rk4 = sorted((int(k[4:]), str(k), int(c)) for k, c in zip(keys, counts) if k.startswith("rk4x"))
+    rest = [(str(k), int(c)) for k, c in zip(keys, counts) if not k.startswith("rk4x")]
+    return {k: c for _, k, c in rk4} | dict(rest)
 
 
 def _bucket(n: int, n_devices: int) -> int:
@@ -99,17 +153,17 @@ CHUNK = 1024
 STATIC_GROUP = 256
 
 
-@partial(jax.jit, static_argnames=("n_steps", "dt", "static_substeps", "implicit", "road_batched",
+@partial(jax.jit, static_argnames=("n_steps", "dt", "static_route", "road_batched",
                                    "plant_batched", "paired"))
-def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_substeps, implicit, road_batched,
+def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batched,
                plant_batched, paired) -> Metrics:
-    """vmap of :func:`rollout` over gains (and roads, plants), RK4 or the implicit solver.
-
-    ``substeps`` is traced unless ``static_substeps`` is given: a genetic algorithm's small
-    groups with varying substep counts then reuse one program per bucket size.
+    """vmap of :func:`rollout` over gains (and roads, plants), with the solver of
+    ``static_route`` (a :func:`_route` code); None: RK4 with a traced ``substeps``, so that a
+    genetic algorithm's small groups with varying substep counts reuse one program per
+    bucket size.
     """
     observer = MetricsObserver(dt)
-    solver = Adaptive() if implicit else RK4(substeps if static_substeps is None else static_substeps)
+    solver = RK4(substeps) if static_route is None else _solver(static_route)
 
     def one(p, K, eps, road):
         return rollout(p, FuzzyPDC(K, eps), road, solver, observer, n_steps, dt)[0]
@@ -152,15 +206,17 @@ def simulate_batch(
     plant on the s-th road) and the shape is ``(S, N)``.  One member that diverges is flagged in its own entry; the others are unaffected.
     Members with non-finite gains (``FLAG_NONFINITE``) or an unstable unsaturated closed loop
     (``FLAG_UNSTABLE``) are not integrated: their metrics are NaN.  Members too stiff
-    for the fixed-step path go to the implicit solver (``stiff="implicit"``) or are flagged
-    ``FLAG_TOO_STIFF`` (``stiff="flag"``).
+    for RK4 within :data:`RK4_SUBSTEP_LIMIT` substeps go to the fixed-step Rosenbrock path
+    (``stiff="implicit"``, bounded cost), to diffrax's adaptive Kvaerno5
+    (``stiff="adaptive"``, unbounded cost) or are flagged ``FLAG_TOO_STIFF``
+    (``stiff="flag"``).  :func:`solver_histogram` says which members take which path.
     """
     require_x64()
     K = np.asarray(K, dtype=float)
     if K.ndim != 3 or K.shape[1:] != (2, 6):
         raise InputError(f"gains must have shape (N, 2, 6), got {K.shape}")
-    if stiff not in ("implicit", "flag"):
-        raise InputError(f"stiff must be 'implicit' or 'flag', got {stiff!r}")
+    if stiff not in ("implicit", "adaptive", "flag"):
+        raise InputError(f"stiff must be 'implicit', 'adaptive' or 'flag', got {stiff!r}")
     eps = np.broadcast_to(np.asarray(eps, dtype=float), K.shape[:1])
     n = check_horizon(duration, dt)
     if paired:
@@ -170,21 +226,21 @@ def simulate_batch(
     sub = batch_substeps(p, K, dt, plant_batched)
     lead = (_leading(p),) if plant_batched else ()
     lead += (_leading(road),) if road_batched and not paired else ()
+    route = _route(sub, stiff)
     finite = np.all(np.isfinite(K), axis=(1, 2))
-    flags = np.select([~finite, sub < 0, sub == 0], [FLAG_NONFINITE, FLAG_UNSTABLE, FLAG_TOO_STIFF], 0)
+    flags = np.select([~finite, sub < 0, route == _FLAGGED], [FLAG_NONFINITE, FLAG_UNSTABLE, FLAG_TOO_STIFF], 0)
     out = [np.array(v) for v in flagged_metrics(lead + (K.shape[0],), flags)]
-    groups = np.unique(sub[(sub > 0) | ((sub == 0) & (stiff == "implicit"))])
     pending = []  # dispatch every chunk first (JAX runs them asynchronously), then collect
-    for s in groups:
-        members = np.flatnonzero(sub == s)
+    for r in np.unique(route[route != _FLAGGED]):
+        members = np.flatnonzero(route == r)
         for start in range(0, members.size, CHUNK):
             idx = members[start : start + CHUNK]
             size = _bucket(idx.size, jax.local_device_count())
             padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
-            static = int(s) if size >= STATIC_GROUP else None
+            # RK4 groups below STATIC_GROUP share one program with a traced substep count.
+            static = int(r) if (r < 0 or size >= STATIC_GROUP) else None
             m = _run_gains(p, _shard(K[padded]), _shard(eps[padded]), road, n, float(dt),
-                           jnp.asarray(max(int(s), 1)), static, bool(s == 0), road_batched,
-                           plant_batched, paired)
+                           jnp.asarray(max(int(r), 1)), static, road_batched, plant_batched, paired)
             pending.append((idx, m))
     for idx, m in pending:
         for field, arr in zip(out, m):

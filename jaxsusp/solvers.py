@@ -4,23 +4,44 @@
   (chosen per gain set from the closed-loop spectra: :mod:`jaxsusp.stepsize`).  A Python int
   is static (the substep loop is unrolled, and ``jax.grad`` goes through it); a JAX integer is
   traced, so that one compiled program serves every substep count (forward only).
-* :class:`Adaptive`: one of diffrax's adaptive solvers, by default the implicit Kvaerno5 for
-  gain sets too stiff for RK4 (closed-loop poles near −1e7 s⁻¹), with error control.
+* :class:`Rosenbrock`: the L-stable, linearly implicit ROS2 at a fixed step, for gain sets
+  too stiff for RK4 (closed-loop poles near −1e7 s⁻¹).  No Newton iteration and no step-size
+  control: each step costs the same (one 6×6 Jacobian, one LU, two solves), so a stiff member
+  of a batch costs a bounded multiple of an ordinary one instead of minutes.
+* :class:`Adaptive`: one of diffrax's adaptive solvers (the implicit Kvaerno5 by default) with
+  error control: the accurate, unbounded-cost path, kept for checks and for users.
 
-Both are pytrees (``eqx.Module``); under ``eqx.filter_jit`` their Python fields are static.
+All are pytrees (``eqx.Module``); under ``eqx.filter_jit`` their Python fields are static.
 """
 
 from __future__ import annotations
 
 import equinox as eqx
 import jax
-
+import jax.numpy as jnp
 
 
 class RK4(eqx.Module):
     """Fixed-step RK4 at h = dt / ``substeps``."""
 
     substeps: int | jax.Array = 1
+
+    #: Where in a step the road velocity is needed, in half steps (start, middle, end).
+    nodes = (0, 1, 2)
+
+
+class Rosenbrock(eqx.Module):
+    """ROS2 (Verwer, Spee, Blom & Hundsdorfer 1999) at h = dt / ``substeps``.
+
+    Second order for *any* matrix in place of the Jacobian (a W-method), so leaving out the
+    road's ∂f/∂t costs no order; L-stable with γ = 1 + 1/√2, so a pole at −1e7 s⁻¹ is damped at
+    any step instead of limiting it.  The Jacobian is the exact one at each step's start
+    (``jax.jacfwd``): a frozen one would freeze the spool whenever the valve saturates.
+    """
+
+    substeps: int = 8
+
+    nodes = (0, 2)
 
 
 class Adaptive(eqx.Module):
@@ -40,6 +61,72 @@ def rk4_step(field, x, h, w0, wm, w1):
     k3 = field(x + 0.5 * h * k2, wm)
     k4 = field(x + h * k3, w1)
     return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+#: γ of ROS2: 1 + 1/√2 makes the method L-stable.
+ROS2_GAMMA = 1.0 + 0.5**0.5
+
+
+class LowRankJacobian(eqx.Module):
+    """The Jacobian as J(x) = A + Σ_r e_r·d_r(x)ᵀ: a constant matrix ``A`` [6×6] and state-
+    dependent ``rows`` only (this plant: the f·x6 term in row 5 and the valve voltage in
+    row 6).  Then I − γhJ = M − U·Vᵀ with M = I − γhA inverted once per run, U = γh·[e_r]
+    and Vᵀ = [d_r]ᵀ from one vector-Jacobian product per row, and the ROS2 solves are
+    Woodbury's with a 2×2 system per step, instead of a batched 6×6 LU (measured: the LU's
+    LAPACK calls made a ROS2 step cost ~14 RK4 substeps; see experiments/bench_sim.py).
+    """
+
+    A: jax.Array
+    Minv: jax.Array  #: (I − γhA)⁻¹
+    Z: jax.Array  #: Minv·U, (6, len(rows))
+    rows: tuple = eqx.field(static=True)
+
+    @staticmethod
+    def build(A, h, rows) -> "LowRankJacobian":
+        n = A.shape[0]
+        Minv = jnp.linalg.inv(jnp.eye(n, dtype=A.dtype) - (ROS2_GAMMA * h) * A)
+        U = (ROS2_GAMMA * h) * jnp.eye(n, dtype=A.dtype)[:, list(rows)]
+        return LowRankJacobian(A, Minv, Minv @ U, tuple(rows))
+
+
+def ros2_step(field, x, h, w0, w1, jac: LowRankJacobian | None = None):
+    """One ROS2 step of ``ẋ = field(x, w)`` [6-vector] with step ``h`` [s], road velocity
+    ``w0``/``w1`` at the step's start/end [m/s]:
+
+        (I − γhJ) k1 = f(x, w0),   (I − γhJ) k2 = f(x + h k1, w1) − 2 k1,
+        x⁺ = x + h (3/2 k1 + 1/2 k2),           J = ∂f/∂x at (x, w0).
+
+    ``jac`` (:class:`LowRankJacobian`): solve by its structure; None: a dense 6×6 LU.
+    """
+    n = x.shape[0]
+    if jac is None:
+        f0, jvp = jax.linearize(lambda y: field(y, w0), x)
+        J = jax.vmap(jvp, out_axes=1)(jnp.eye(n, dtype=x.dtype))
+        lu = jax.scipy.linalg.lu_factor(jnp.eye(n, dtype=x.dtype) - (ROS2_GAMMA * h) * J)
+
+        def solve(r):
+            return jax.scipy.linalg.lu_solve(lu, r)
+    else:
+        f0, vjp = jax.vjp(lambda y: field(y, w0), x)
+        eye = jnp.eye(n, dtype=x.dtype)
+        Vt = jnp.stack([vjp(eye[r])[0] - jac.A[r] for r in jac.rows])  # d_rᵀ, (k, 6)
+        C = jnp.eye(len(jac.rows), dtype=x.dtype) - Vt @ jac.Z  # capacitance, (k, k)
+
+        def solve(r):
+            y = jac.Minv @ r
+            return y + jac.Z @ _solve_small(C, Vt @ y)
+    k1 = solve(f0)
+    k2 = solve(field(x + h * k1, w1) - 2.0 * k1)
+    return x + h * (1.5 * k1 + 0.5 * k2)
+
+
+def _solve_small(C, b):
+    """C⁻¹ b for the k×k capacitance matrix; k = 2 in closed form (a batched LAPACK call per
+    stage would cost more than the whole step)."""
+    if C.shape == (2, 2):
+        det = C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0]
+        return jnp.stack([C[1, 1] * b[0] - C[0, 1] * b[1], C[0, 0] * b[1] - C[1, 0] * b[0]]) / det
+    return jnp.linalg.solve(C, b)
 
 
 def diffrax_solver(method: str):
