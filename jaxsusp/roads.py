@@ -114,10 +114,16 @@ def iso8608_road(
 ) -> Road:
     """Random road of ISO 8608 class A–H at ``speed`` [m/s], by harmonic superposition.
 
-    Spatial frequencies n_k [cycles/m] are the midpoints of ``n_components`` equal bins of
-    ``band``; amplitudes a_k = sqrt(2·G_d(n_k)·Δn) with G_d(n) = G_d(n0)·(n/n0)⁻², waviness 2,
-    n0 = 0.1; phases uniform on [0, 2π) from ``numpy.random.default_rng(seed)``.  Time
-    frequencies are f_k = n_k·speed.  The same (class, speed, seed) gives the same road.
+    ``band`` [cycles/m] is cut into ``n_components`` bins of equal ratio (log-spaced edges
+    e_k); component k sits at the bin's geometric centre n_k = sqrt(e_k·e_{k+1}) with the
+    bin's whole power, a_k = sqrt(2·∫ G_d dn) over [e_k, e_{k+1}], G_d(n) = G_d(n0)·(n/n0)⁻²
+    (waviness 2, n0 = 0.1).  Why: G_d falls as n⁻², so most of the power is at the lowest
+    frequencies, where equal bins of the whole band put one to three components per octave
+    and the midpoint rule missed the band power by up to 18 % (sampled PSD against the
+    standard's formula, tests/test_iso_spectrum.py); equal-ratio bins put ~25 components in
+    every octave and the bin integrals are exact.  Phases uniform on [0, 2π) from
+    ``numpy.random.default_rng(seed)``; time frequencies f_k = n_k·speed.  The same (class,
+    speed, seed) gives the same road.
     """
     c = str(road_class).upper()
     if c not in ISO8608_GD0:
@@ -128,13 +134,15 @@ def iso8608_road(
         raise InputError(f"road seed must be an integer >= 0, got {seed!r}")
     if int(n_components) < 1:
         raise InputError("n_components must be >= 1")
-    lo, hi = band
-    dn = (hi - lo) / n_components
-    n = lo + dn * (np.arange(n_components) + 0.5)
-    gd = ISO8608_GD0[c] * (n / 0.1) ** -2.0
+    lo, hi = (float(v) for v in band)
+    if not (np.isfinite(hi) and 0.0 < lo < hi):
+        raise InputError(f"ISO road band must satisfy 0 < low < high [cycles/m], got {band}")
+    edges = lo * (hi / lo) ** (np.arange(n_components + 1) / n_components)
+    n = np.sqrt(edges[:-1] * edges[1:])
+    power = ISO8608_GD0[c] * 0.1**2 * (1.0 / edges[:-1] - 1.0 / edges[1:])  # ∫ G_d dn per bin [m²]
     phase = np.random.default_rng(seed).uniform(0.0, 2.0 * np.pi, n_components)
     return Road(
-        amp=jnp.asarray(np.sqrt(2.0 * gd * dn)),
+        amp=jnp.asarray(np.sqrt(2.0 * power)),
         freq=jnp.asarray(n * speed),
         phase=jnp.asarray(phase),
     )
