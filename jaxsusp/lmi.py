@@ -42,7 +42,7 @@ from .errors import InputError
 from .lmi_backends import BACKENDS, SOLVERS, Backend, TryOutcome  # noqa: F401 (API)
 from .model import disturbance_matrix, input_matrix, output_matrix, vertex_matrices
 from .params import PlantParams, plant_params
-from .verify import Verification, verify_gains
+from .verify import Verification, verify_gains, verify_gains_many
 
 #: Diagonal of T [m, m, m/s, m/s, N, m].  Chosen by trial among magnitudes of x on road (25)
 #: (1e-2, 1e-3, 0.1, 0.1, 1e2, 1e-5 and neighbours): this one gave verified points and the
@@ -352,6 +352,25 @@ class LMIEngine:
                             check_hinf=check_hinf,
                             force_region=self.force_region if ellipsoid else None)
 
+    def verify_many(self, cands: Sequence[dict], points: Sequence[LMIPoint], *,
+                    check_hinf: bool = True, ellipsoid: bool = False) -> list[Verification]:
+        """:meth:`verify` of many candidates (:meth:`_candidate` dicts) at once; one alone
+        goes through :meth:`verify` itself (the same implementation, unstacked)."""
+        if not cands:
+            return []
+        if len(cands) == 1:
+            c, pt = cands[0], points[0]
+            return [self.verify(c["Q"], c["K"], c["mu"], c["gamma"], pt.eps, pt.rho,
+                                check_hinf=check_hinf, ellipsoid=ellipsoid)]
+        d = self.data
+        stack = {k: np.array([c[k] for c in cands], float) for k in ("Q", "K", "mu", "gamma")}
+        return verify_gains_many(d.A, d.B1, d.B2, d.C, d.ulim, stack["Q"], stack["K"],
+                                 stack["mu"], stack["gamma"],
+                                 np.array([p.eps for p in points], float),
+                                 np.array([p.rho for p in points], float),
+                                 check_hinf=check_hinf,
+                                 force_region=self.force_region if ellipsoid else None)
+
     def _candidate(self, pt: LMIPoint, values: tuple) -> dict:
         """Scaled solver values → original coordinates, with the gains that will be shipped."""
         T = self.T
@@ -389,26 +408,32 @@ class LMIEngine:
                 break
             answers = self.backend.solve(form.problem, [self.assign(form, points[i])
                                                         for i in pending], att, read)
-            for i, ans in zip(pending, answers):
-                s, pt, t0 = st[i], points[i], time.perf_counter()
-                if ans.outcome is TryOutcome.SOLVED:
-                    c = self._candidate(pt, ans.values)
-                    v = self.verify(c["Q"], c["K"], c["mu"], c["gamma"], pt.eps, pt.rho,
-                                    check_hinf=check_hinf, ellipsoid=form.ellipsoid)
-                    rec = dict(c, solver=att.solver, solver_status=ans.solver_status,
-                               verification=v)
-                    if v.ok:
-                        s["done"] = rec
-                    else:
-                        s["notes"].append(f"{att.solver}: {ans.solver_status} but not verified "
-                                          f"({v.reason})")
-                        s["first"] = s["first"] or rec
+            t0 = time.perf_counter()
+            solved = [(i, ans) for i, ans in zip(pending, answers)
+                      if ans.outcome is TryOutcome.SOLVED]
+            cands = [self._candidate(points[i], ans.values) for i, ans in solved]
+            checks = self.verify_many(cands, [points[i] for i, _ in solved],
+                                      check_hinf=check_hinf, ellipsoid=form.ellipsoid)
+            t_check = (time.perf_counter() - t0) / max(len(solved), 1)  # each one's share
+            for (i, ans), c, v in zip(solved, cands, checks):
+                s = st[i]
+                rec = dict(c, solver=att.solver, solver_status=ans.solver_status,
+                           verification=v)
+                if v.ok:
+                    s["done"] = rec
                 else:
+                    s["notes"].append(f"{att.solver}: {ans.solver_status} but not verified "
+                                      f"({v.reason})")
+                    s["first"] = s["first"] or rec
+                s["t"] += t_check
+            for i, ans in zip(pending, answers):
+                s = st[i]
+                if ans.outcome is not TryOutcome.SOLVED:
                     s["infeasible"] |= ans.outcome is TryOutcome.INFEASIBLE
                     note = f"{att.solver}: {ans.solver_status}"
                     if note not in s["notes"]:  # the Clarabel retries often fail alike
                         s["notes"].append(note)
-                s["t"] += ans.seconds + time.perf_counter() - t0
+                s["t"] += ans.seconds
             pending = [i for i in pending if st[i]["done"] is None]
         out = []
         for pt, s in zip(points, st):

@@ -268,38 +268,69 @@ class DesignProblem:
         """Stage 1: min γ²; stage 2 (unless ``criterion='min_gamma'``): γ ≤ (1+δ)γ*, criterion.
 
         ``ellipsoid_in_region`` adds ρ_p·Q₅₅ ≤ force_region² to both stages.  Never raises for
-        an infeasible or numerically failed (ε, ρ_p): the result says so.
+        an infeasible or numerically failed (ε, ρ_p): the result says so.  One point of
+        :meth:`design_many`.
         """
-        eps, rho = check_eps_rho(eps, rho)
+        return self.design_many([eps], [rho], criterion, delta, solver, check_hinf,
+                                ellipsoid_in_region)[0]
+
+    def design_many(self, eps, rho, criterion: str = DEFAULT_CRITERION,
+                    delta: float = DEFAULT_DELTA, solver: str = "auto",
+                    check_hinf: bool = True,
+                    ellipsoid_in_region: bool = False) -> list[DesignResult]:
+        """:meth:`design` at every (eps[j], rho[j]) (two sequences of equal length), batched.
+
+        Stage 1 for all points in one :meth:`~jaxsusp.lmi.LMIEngine.solve_many`, stage 2 for
+        those verified in another, with the same fallbacks as one design (a failed stage 2
+        keeps the verified stage-1 point).  A bad (ε, ρ_p) raises :class:`InputError` before
+        anything is solved; ``solve_time`` is each design's share of the batch.
+        """
+        eps, rho = np.atleast_1d(eps), np.atleast_1d(rho)
+        if eps.shape != rho.shape or eps.ndim != 1:
+            raise InputError(f"eps and rho must be two sequences of one length, got shapes "
+                             f"{eps.shape} and {rho.shape}")
+        pts = [check_eps_rho(e, r) for e, r in zip(eps, rho)]
         if criterion != "min_gamma" and criterion not in CRITERIA:
             raise InputError(f"unknown criterion {criterion!r}; "
                              f"use min_gamma, {', '.join(CRITERIA)}")
         if not (np.isfinite(delta) and delta >= 0):
             raise InputError(f"delta must be a finite number >= 0, got {delta}")
-        E, ell, t0 = self.engine, bool(ellipsoid_in_region), time.perf_counter()
+        E, ell = self.engine, bool(ellipsoid_in_region)
+        s1s = E.solve_many(E.problem("min_gamma", ellipsoid=ell),
+                           [LMIPoint(e, r) for e, r in pts], solver, check_hinf)
+        # The cap is built on the solver's γ*, not the reported one: the margin is a report.
+        todo = [j for j, s in enumerate(s1s) if s.verified] if criterion != "min_gamma" else []
+        s2s = {}
+        if todo:
+            s2s = dict(zip(todo, E.solve_many(
+                self._stage2(criterion, ell),
+                [LMIPoint(*pts[j], gamma_cap=(1.0 + delta) * s1s[j].gamma_solver)
+                 for j in todo], solver, check_hinf)))
+        return [self._result(pts[j][0], pts[j][1], s1s[j], s2s.get(j), criterion, delta, ell)
+                for j in range(len(pts))]
+
+    def _result(self, eps, rho, s1: Solution, s2: Solution | None, criterion, delta,
+                ell) -> DesignResult:
+        """One design's result from its stage-1 and (if any) stage-2 solutions."""
+        t = s1.solve_time + (0.0 if s2 is None else s2.solve_time)
         common = dict(eps=eps, rho=rho, criterion=criterion, delta=delta,
-                      force_region=E.force_region, ellipsoid_in_region=ell)
-        s1 = E.solve(E.problem("min_gamma", ellipsoid=ell), LMIPoint(eps, rho), solver, check_hinf)
+                      force_region=self.engine.force_region, ellipsoid_in_region=ell,
+                      solve_time=t)
         if not s1.verified:
-            return DesignResult(outcome=s1.status, solve_time=time.perf_counter() - t0,
-                                reason="; ".join(s1.notes), **_certificate(s1), **common)
+            return DesignResult(outcome=s1.status, reason="; ".join(s1.notes),
+                                **_certificate(s1), **common)
         stage1 = dict(outcome=Status.VERIFIED, gamma_star=s1.gamma, K=s1.K, stage1_K=s1.K,
                       **_certificate(s1))
         if criterion == "min_gamma":
-            return DesignResult(solve_time=time.perf_counter() - t0, reason="; ".join(s1.notes),
-                                **stage1, **{**common, "delta": 0.0})
-        # The cap is built on the solver's γ*, not the reported one: the margin is a report.
-        cap = (1.0 + delta) * s1.gamma_solver
-        s2 = E.solve(self._stage2(criterion, ell), LMIPoint(eps, rho, gamma_cap=cap), solver,
-                     check_hinf)
+            return DesignResult(reason="; ".join(s1.notes), **stage1,
+                                **{**common, "delta": 0.0})
         if not s2.verified:  # keep the verified stage-1 point, and say why
-            return DesignResult(solve_time=time.perf_counter() - t0, **stage1,
-                                **{**common, "criterion": "min_gamma"},
+            return DesignResult(**stage1, **{**common, "criterion": "min_gamma"},
                                 reason=f"stage 2 {criterion} failed, stage-1 point kept "
                                        f"({'; '.join(s2.notes)})")
-        return DesignResult(outcome=Status.VERIFIED, gamma_star=s1.gamma, K=s2.K, stage1_K=s1.K,
-                            solve_time=time.perf_counter() - t0,
-                            reason="; ".join(s1.notes + s2.notes), **_certificate(s2), **common)
+        return DesignResult(outcome=Status.VERIFIED, gamma_star=s1.gamma, K=s2.K,
+                            stage1_K=s1.K, reason="; ".join(s1.notes + s2.notes),
+                            **_certificate(s2), **common)
 
 
 class CertifyProblem:
@@ -334,22 +365,37 @@ MAX_GAIN = 1e12
 _CACHE: dict = {}
 
 
-def _cached(cls, p, scaling):
-    key = (cls.__name__, repr(p), None if scaling is None else tuple(np.ravel(scaling)))
+def _cached(cls, p, scaling, backend: str = "cvxpy"):
+    key = (cls.__name__, repr(p), None if scaling is None else tuple(np.ravel(scaling)),
+           backend)
     if key not in _CACHE:
-        _CACHE[key] = cls(p, scaling)
+        _CACHE[key] = cls(p, scaling, backend=backend)
     return _CACHE[key]
 
 
 def design(eps: float, rho: float, criterion: str = DEFAULT_CRITERION,
            delta: float = DEFAULT_DELTA, p: PlantParams | None = None, scaling=None,
-           solver: str = "auto", ellipsoid_in_region: bool = False) -> DesignResult:
+           solver: str = "auto", ellipsoid_in_region: bool = False,
+           backend: str = "cvxpy") -> DesignResult:
     """Two-stage fuzzy H∞ design at (ε, ρ_p); the compiled problem is cached per plant/scaling."""
-    return _cached(DesignProblem, p, scaling).design(eps, rho, criterion, delta, solver,
-                                                     ellipsoid_in_region=ellipsoid_in_region)
+    return design_many([eps], [rho], criterion, delta, p, scaling, solver,
+                       ellipsoid_in_region, backend)[0]
+
+
+def design_many(eps, rho, criterion: str = DEFAULT_CRITERION, delta: float = DEFAULT_DELTA,
+                p: PlantParams | None = None, scaling=None, solver: str = "auto",
+                ellipsoid_in_region: bool = False, backend: str = "cvxpy") -> list[DesignResult]:
+    """Two-stage designs at every (eps[j], rho[j]) in one batch (see :meth:`DesignProblem.
+    design_many`); cached per plant, scaling and backend like :func:`design`.
+
+    ``backend="jax"`` solves each stage of the whole batch with the batched barrier method
+    (:mod:`jaxsusp.lmi_ipm`), then cvxpy/Clarabel for the points it did not verify.
+    """
+    return _cached(DesignProblem, p, scaling, backend).design_many(
+        eps, rho, criterion, delta, solver, ellipsoid_in_region=ellipsoid_in_region)
 
 
 def certify(K1, K2, eps: float, rho: float, p: PlantParams | None = None, scaling=None,
-            solver: str = "auto") -> DesignResult:
+            solver: str = "auto", backend: str = "cvxpy") -> DesignResult:
     """Certify fixed gains K1, K2 (6 numbers each) at (ε, ρ_p): ``.feasible`` and ``.gamma``."""
-    return _cached(CertifyProblem, p, scaling).certify(K1, K2, eps, rho, solver)
+    return _cached(CertifyProblem, p, scaling, backend).certify(K1, K2, eps, rho, solver)

@@ -56,33 +56,48 @@ class Verification:
 
 def definiteness_margin(M: np.ndarray) -> tuple[float, float]:
     """(min, max) eigenvalue of D·M·D, D = diag(|M_ii|)^(-1/2); same inertia as M (symmetric)."""
-    M = 0.5 * (M + M.T)
-    d = np.sqrt(np.abs(np.diag(M)))
+    lo, hi = definiteness_margins(M)
+    return float(lo), float(hi)
+
+
+def definiteness_margins(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`definiteness_margin` of a stack (..., s, s): (min, max) arrays of shape (...)."""
+    M = 0.5 * (M + np.swapaxes(M, -1, -2))
+    d = np.sqrt(np.abs(np.diagonal(M, axis1=-2, axis2=-1)))
     d = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 1.0)
-    ev = np.linalg.eigvalsh(d[:, None] * M * d[None, :])
-    return float(ev[0]), float(ev[-1])
+    ev = np.linalg.eigvalsh(d[..., :, None] * M * d[..., None, :])
+    return ev[..., 0], ev[..., -1]
 
 
 def lmi19(A, B1, B2, C, Q, Y, mu, gamma, eps) -> np.ndarray:
     """The 9×9 matrix Φ of (19) for one vertex, with ϵ⁻¹ = ``mu``; must be ≺ 0.
 
     Shapes: A (6,6), B1 (6,1), B2 (6,1), C (1,6), Q (6,6), Y (1,6); ``eps`` is ε ∈ (0, 1).
+    Stacks work too: Q (..., 6, 6), Y (..., 1, 6) and mu, gamma, eps of shape (...).
     """
+    Q, Y = np.asarray(Q, float), np.asarray(Y, float)
+    mu, gamma, eps = (np.asarray(v, float)[..., None, None] for v in (mu, gamma, eps))
     a = 0.5 * (1.0 + eps)
     b = (2.0 / (1.0 - eps)) ** 2
-    M11 = A @ Q + Q @ A.T + a * (Y.T @ B2.T + B2 @ Y) + mu * (B2 @ B2.T)
-    z = np.zeros((1, 1))
+    Yt = np.swapaxes(Y, -1, -2)
+    M11 = A @ Q + Q @ A.T + a * (Yt @ B2.T + B2 @ Y) + mu * (B2 @ B2.T)
+    z = np.zeros(Q.shape[:-2] + (1, 1))
+    one = np.ones_like(z)
+    B1s = np.broadcast_to(B1, Q.shape[:-2] + B1.shape)
     return np.block([
-        [M11, Y.T, Q @ C.T, B1],
-        [Y, -b * mu * np.eye(1), z, z],
-        [C @ Q, z, -np.eye(1), z],
-        [B1.T, z, z, -gamma**2 * np.eye(1)],
+        [M11, Yt, Q @ C.T, B1s],
+        [Y, -b * mu * one, z, z],
+        [C @ Q, z, -one, z],
+        [np.swapaxes(B1s, -1, -2), z, z, -gamma**2 * one],
     ])
 
 
 def lmi23(Q, Y, eps, rho, ulim) -> np.ndarray:
-    """The 7×7 matrix of (23), [[(u_lim/ε)², Y], [Yᵀ, Q/ρ_p]]; must be ⪰ 0."""
-    return np.block([[np.array([[(ulim / eps) ** 2]]), Y], [Y.T, Q / rho]])
+    """The 7×7 matrix of (23), [[(u_lim/ε)², Y], [Yᵀ, Q/ρ_p]]; must be ⪰ 0 (stacks too)."""
+    Q, Y = np.asarray(Q, float), np.asarray(Y, float)
+    eps, rho = (np.asarray(v, float)[..., None, None] for v in (eps, rho))
+    return np.block([[(ulim / eps) ** 2 * np.ones(Q.shape[:-2] + (1, 1)), Y],
+                     [np.swapaxes(Y, -1, -2), Q / rho]])
 
 
 def hinf_norm(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1e5):
@@ -91,34 +106,54 @@ def hinf_norm(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1e
     A grid sweep gives a LOWER bound on the norm (the true peak may fall between samples): it
     can reject a design whose norm exceeds γ, never prove that the norm is below γ.
 
-    ``A`` is (n, n) or a stack (L, n, n) (then the result is an (L,) array).  Returns ``inf``
-    for a non-Hurwitz A.  ω in rad/s; the grid spans [w_min, w_max] widened to the spectrum,
-    plus every eigenvalue's modulus (where lightly damped peaks sit); the four largest grid
-    values are zoomed into three times on a 16-point sub-grid (relative accuracy ~1e-9).
+    ``A`` is (n, n) or a stack (L, n, n) (then the result is an (L,) array, on one grid).
+    Returns ``inf`` for a non-Hurwitz A.  ω in rad/s; the grid spans [w_min, w_max] widened to
+    the spectrum, plus every eigenvalue's modulus (where lightly damped peaks sit); the four
+    largest grid values are zoomed into three times on a 16-point sub-grid (relative accuracy
+    ~1e-9).  :func:`hinf_norms` is the same sweep for many stacks at once.
     """
     A = np.asarray(A, dtype=float)
-    single = A.ndim == 2
-    A = A[None] if single else A
+    best = hinf_norms(A.reshape((1, -1) + A.shape[-2:]), B, C, n_grid, w_min, w_max)[0]
+    return float(best[0]) if A.ndim == 2 else best
+
+
+def hinf_norms(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1e5):
+    """:func:`hinf_norm` of N stacks at once: A (N, L, n, n) → (N, L), one grid per stack.
+
+    Each stack's grid is the one :func:`hinf_norm` would build for it alone (padded to a common
+    length with NaN, which never wins), so a stack's norms do not depend on the others.
+    """
+    A = np.asarray(A, dtype=float)
+    N, L, n = A.shape[0], A.shape[1], A.shape[-1]
     lam = np.linalg.eigvals(A)
-    mags = np.abs(lam[np.abs(lam) > 0])
-    lo, hi = min(w_min, 0.1 * mags.min()), max(w_max, 10.0 * mags.max())
-    w = np.unique(np.concatenate([[0.0], np.logspace(np.log10(lo), np.log10(hi), n_grid), mags]))
-    w = np.broadcast_to(w, (A.shape[0], w.size))
-    g = _gain(A, B, C, w)
+    grids = []
+    for d in range(N):
+        mags = np.abs(lam[d][np.abs(lam[d]) > 0])
+        lo = min(w_min, 0.1 * mags.min()) if mags.size else w_min
+        hi = max(w_max, 10.0 * mags.max()) if mags.size else w_max
+        grids.append(np.unique(np.concatenate([[0.0], np.logspace(np.log10(lo), np.log10(hi),
+                                                                   n_grid), mags])))
+    size = np.repeat([g.size for g in grids], L)
+    w = np.full((N, max(size)), np.nan)
+    for d, g in enumerate(grids):
+        w[d, : g.size] = g
+    w = np.repeat(w, L, axis=0)  # (N·L, m): each loop on its stack's grid
+    A = A.reshape(N * L, n, n)
+    g = np.where(np.isnan(w), -np.inf, _gain(A, B, C, np.nan_to_num(w)))
     best = g.max(axis=1)
+    r = np.arange(N * L)
     for k in range(4):  # zoom around each loop's k-th largest grid value
         idx = np.argsort(g, axis=1)[:, -1 - k]
-        a = w[np.arange(A.shape[0]), np.maximum(idx - 1, 0)]
-        b = w[np.arange(A.shape[0]), np.minimum(idx + 1, w.shape[1] - 1)]
+        a = w[r, np.maximum(idx - 1, 0)]
+        b = w[r, np.minimum(idx + 1, size - 1)]
         for _ in range(3):
             sub = a[:, None] + (b - a)[:, None] * np.linspace(0.0, 1.0, 16)[None]
             gs = _gain(A, B, C, sub)
             j = gs.argmax(axis=1)
             best = np.maximum(best, gs.max(axis=1))
-            r = np.arange(A.shape[0])
             a, b = sub[r, np.maximum(j - 1, 0)], sub[r, np.minimum(j + 1, 15)]
-    best = np.where(lam.real.max(axis=1) >= 0, np.inf, best)
-    return float(best[0]) if single else best
+    best = np.where(lam.real.max(axis=-1).reshape(-1) >= 0, np.inf, best)
+    return best.reshape(N, L)
 
 
 def _gain(A, B, C, w):
@@ -131,9 +166,17 @@ def _gain(A, B, C, w):
 
 def frozen_closed_loops(A_list, B2, K, eps) -> list[np.ndarray]:
     """A_i + k·B2·K_i for each vertex i and k ∈ {ε, (1+ε)/2, 1}; ``K`` is (2, 6)."""
-    K = np.asarray(K, dtype=float).reshape(2, 6)
-    return [A + k * B2 @ K[i : i + 1] for i, A in enumerate(A_list)
-            for k in (eps, 0.5 * (1.0 + eps), 1.0)]
+    return list(_frozen_stack(A_list, B2, np.asarray(K, float).reshape(1, 2, 6),
+                              np.array([eps], float))[0])
+
+
+def _frozen_stack(A_list, B2, K, eps) -> np.ndarray:
+    """The six frozen loops of N designs: K (N, 2, 6), eps (N,) → (N, 6, 6, 6)."""
+    out = []
+    for i, A in enumerate(A_list):
+        for k in (eps, 0.5 * (1.0 + eps), np.ones_like(eps)):
+            out.append(A + k[:, None, None] * (B2 @ K[:, i : i + 1]))
+    return np.stack(out, axis=1)
 
 
 def verify_certificate(A_list, B1, B2, C, ulim, Q, Y_list, mu, gamma, eps, rho,
@@ -151,8 +194,9 @@ def verify_certificate(A_list, B1, B2, C, ulim, Q, Y_list, mu, gamma, eps, rho,
             K = np.linalg.solve(Q, Y.T).T  # Y Q⁻¹, Q symmetric
         except np.linalg.LinAlgError:
             K = None
-    return _verify(A_list, B1, B2, C, ulim, Q, K, Y, mu, gamma, eps, rho, check_hinf,
-                   force_region)
+    return _verify_many(A_list, B1, B2, C, ulim, Q[None], None if K is None else K[None],
+                        Y[None], *(np.array([v], float) for v in (mu, gamma, eps, rho)),
+                        check_hinf, force_region)[0]
 
 
 def verify_gains(A_list, B1, B2, C, ulim, Q, K, mu, gamma, eps, rho,
@@ -163,44 +207,87 @@ def verify_gains(A_list, B1, B2, C, ulim, Q, K, mu, gamma, eps, rho,
     and the frozen closed loops use K itself.  ``force_region`` [N], when given, also requires
     the invariant ellipsoid {xᵀQ⁻¹x ≤ ρ_p} inside |F_a| ≤ force_region: ρ_p·Q₅₅ ≤ force_region².
     """
-    Q = 0.5 * (np.asarray(Q, float) + np.asarray(Q, float).T)
-    K = np.asarray(K, float).reshape(2, 6)
-    return _verify(A_list, B1, B2, C, ulim, Q, K, K @ Q, mu, gamma, eps, rho, check_hinf,
-                   force_region)
+    return verify_gains_many(A_list, B1, B2, C, ulim, np.asarray(Q, float)[None],
+                             np.asarray(K, float).reshape(1, 2, 6),
+                             *(np.array([v], float) for v in (mu, gamma, eps, rho)),
+                             check_hinf=check_hinf, force_region=force_region)[0]
 
 
-def _verify(A_list, B1, B2, C, ulim, Q, K, Y, mu, gamma, eps, rho, check_hinf,
-            force_region) -> Verification:
-    """(19), (23), Q ≻ 0, μ > 0, [ellipsoid], Hurwitz and swept H∞ for Q (6,6), K, Y (2,6)."""
-    Y_list = [Y[i : i + 1] for i in range(2)]
-    if not all(np.all(np.isfinite(v)) for v in (Q, mu, gamma, Y, 0.0 if K is None else K)):
-        return Verification(False, np.nan, np.nan, np.nan, np.nan, np.nan, float(gamma),
-                            "non-finite certificate")
-    m19 = max(definiteness_margin(lmi19(A, B1, B2, C, Q, Yi, mu, gamma, eps))[1]
-              for A, Yi in zip(A_list, Y_list))
-    m23 = min(definiteness_margin(lmi23(Q, Yi, eps, rho, ulim))[0] for Yi in Y_list)
-    mq = definiteness_margin(Q)[0]
-    q55 = float(rho * Q[4, 4])
+def verify_gains_many(A_list, B1, B2, C, ulim, Q, K, mu, gamma, eps, rho,
+                      check_hinf: bool = True,
+                      force_region: float | None = None) -> list[Verification]:
+    """:func:`verify_gains` for N certificates at once (stacked eigenvalues and sweeps).
+
+    Q (N, 6, 6), K (N, 2, 6), mu, gamma, eps, rho (N,); the same checks and tolerances, one
+    :class:`Verification` per certificate, each independent of the others.
+    """
+    Q = np.asarray(Q, float)
+    Q = 0.5 * (Q + np.swapaxes(Q, -1, -2))
+    K = np.asarray(K, float).reshape(-1, 2, 6)
+    return _verify_many(A_list, B1, B2, C, ulim, Q, K, K @ Q,
+                        *(np.asarray(v, float).reshape(-1) for v in (mu, gamma, eps, rho)),
+                        check_hinf, force_region)
+
+
+def _verify_many(A_list, B1, B2, C, ulim, Q, K, Y, mu, gamma, eps, rho, check_hinf,
+                 force_region) -> list[Verification]:
+    """(19), (23), Q ≻ 0, μ > 0, [ellipsoid], Hurwitz and swept H∞ for N certificates.
+
+    Q (N,6,6), K (N,2,6) or None (Q singular: no gains), Y (N,2,6), the rest (N,).
+    """
+    N = Q.shape[0]
+    Kf = np.zeros((N, 2, 6)) if K is None else K
+    finite = (np.all(np.isfinite(Q), axis=(1, 2)) & np.all(np.isfinite(Y), axis=(1, 2))
+              & np.all(np.isfinite(Kf), axis=(1, 2)) & np.isfinite(mu) & np.isfinite(gamma))
+    # non-finite members get harmless stand-ins, so that the stacks can be formed
+    Qs = np.where(finite[:, None, None], Q, np.eye(6))
+    Ys = np.where(finite[:, None, None], Y, 0.0)
+    Ks = np.where(finite[:, None, None], Kf, 0.0)
+    mus, gs = np.where(finite, mu, 1.0), np.where(finite, gamma, 1.0)
+    m19 = np.max([definiteness_margins(lmi19(A, B1, B2, C, Qs, Ys[:, i : i + 1], mus, gs,
+                                             eps))[1] for i, A in enumerate(A_list)], axis=0)
+    m23 = np.min([definiteness_margins(lmi23(Qs, Ys[:, i : i + 1], eps, rho, ulim))[0]
+                  for i in range(2)], axis=0)
+    mq = definiteness_margins(Qs)[0]
+    q55 = rho * Qs[:, 4, 4]
     reasons = []
-    if not m19 < STRICT_TOL:
-        reasons.append(f"LMI (19) not negative definite (margin {m19:.3g})")
-    if not m23 >= NONSTRICT_TOL:
-        reasons.append(f"LMI (23) violated (margin {m23:.3g})")
-    if not (mq > 0 and mu > 0):
-        reasons.append("Q or mu not positive")
-    if force_region is not None and not q55 <= force_region**2:
-        reasons.append(f"ellipsoid leaves the T-S region (rho*Q55 {q55:.4g} > {force_region:g}^2)")
-    if K is None:
-        reasons.append("Q singular: no gains")
-    max_re, hinf = np.nan, np.nan
-    if not reasons:
-        loops = frozen_closed_loops(A_list, B2, K, eps)
-        max_re = float(max(np.linalg.eigvals(M).real.max() for M in loops))
-        if max_re >= 0:
-            reasons.append(f"frozen closed loop not Hurwitz (max Re {max_re:.3g})")
-        elif check_hinf:
-            hinf = float(np.max(hinf_norm(np.stack(loops), B1, C)))
-            if hinf > gamma * (1.0 + HINF_RTOL):  # a sweep can only reject
-                reasons.append(f"swept H-inf norm {hinf:.6g} exceeds gamma {gamma:.6g}")
-    return Verification(not reasons, m19, m23, mq, max_re, float(hinf), float(gamma),
-                        "; ".join(reasons), q55)
+    for j in range(N):
+        r = []
+        if not m19[j] < STRICT_TOL:
+            r.append(f"LMI (19) not negative definite (margin {m19[j]:.3g})")
+        if not m23[j] >= NONSTRICT_TOL:
+            r.append(f"LMI (23) violated (margin {m23[j]:.3g})")
+        if not (mq[j] > 0 and mus[j] > 0):
+            r.append("Q or mu not positive")
+        if force_region is not None and not q55[j] <= force_region**2:
+            r.append(f"ellipsoid leaves the T-S region (rho*Q55 {q55[j]:.4g} > "
+                     f"{force_region:g}^2)")
+        if K is None:
+            r.append("Q singular: no gains")
+        reasons.append(r)
+    max_re, hinf = np.full(N, np.nan), np.full(N, np.nan)
+    ok = np.array([finite[j] and not reasons[j] for j in range(N)], bool)
+    if ok.any():
+        loops = _frozen_stack(A_list, B2, Ks[ok], eps[ok])
+        max_re[ok] = np.linalg.eigvals(loops).real.max(axis=(1, 2))
+        stable = ok.copy()
+        stable[ok] = max_re[ok] < 0
+        for j in np.flatnonzero(ok & ~stable):
+            reasons[j].append(f"frozen closed loop not Hurwitz (max Re {max_re[j]:.3g})")
+        if check_hinf and stable.any():
+            hinf[stable] = hinf_norms(_frozen_stack(A_list, B2, Ks[stable], eps[stable]),
+                                      B1, C).max(axis=1)
+            for j in np.flatnonzero(stable):
+                if hinf[j] > gamma[j] * (1.0 + HINF_RTOL):  # a sweep can only reject
+                    reasons[j].append(f"swept H-inf norm {hinf[j]:.6g} exceeds gamma "
+                                      f"{gamma[j]:.6g}")
+    out = []
+    for j in range(N):
+        if not finite[j]:
+            out.append(Verification(False, np.nan, np.nan, np.nan, np.nan, np.nan,
+                                    float(gamma[j]), "non-finite certificate"))
+            continue
+        out.append(Verification(not reasons[j], float(m19[j]), float(m23[j]), float(mq[j]),
+                                float(max_re[j]), float(hinf[j]), float(gamma[j]),
+                                "; ".join(reasons[j]), float(q55[j])))
+    return out
