@@ -75,7 +75,8 @@ def load_checkpoint(run_dir: str | Path) -> dict:
             try:
                 r["K"] = np.asarray(r["K"], dtype=float).reshape(2, 6)
             except (TypeError, ValueError):
-                raise InputError(f"--resume {run_dir}: {CHECKPOINT} record {i} has no (2, 6) gains (corrupted)") from None
+                raise InputError(f"--resume {run_dir}: {CHECKPOINT} record {i} has no (2, 6) gains "
+                                 "(corrupted)") from None
     return state
 
 

@@ -68,12 +68,43 @@ def _stopped(pid: int) -> bool:
         return f.read().rsplit(")", 1)[1].split()[0] in ("T", "t")
 
 
+def _descendants(pid: int) -> list[int]:
+    """PIDs of every process below ``pid`` (its solver pool: forkserver, workers, tracker)."""
+    parent = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    parent[int(d)] = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                pass
+    out, todo = [], [pid]
+    while todo:
+        top = todo.pop()
+        kids = [c for c, pp in parent.items() if pp == top]
+        out += kids
+        todo += kids
+    return out
+
+
+def _sigkill(proc) -> None:
+    """SIGKILL ``proc``, then the pool processes it started: a killed search leaves its
+    forkserver, resource tracker and a worker behind, orphaned (seen alive 15 min later)."""
+    below = _descendants(proc.pid)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    for pid in below:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def _kill_after(proc, delay: float) -> None:
     """SIGKILL ``proc`` ``delay`` seconds from now (it must still be running then)."""
     time.sleep(delay)
     assert proc.poll() is None, "the run finished before the kill"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    _sigkill(proc)
 
 
 def _kill_mid_write(proc, d: Path, timeout=240.0) -> str:
@@ -88,8 +119,7 @@ def _kill_mid_write(proc, d: Path, timeout=240.0) -> str:
                 time.sleep(0.0005)
             caught = _parts(d)
             if caught:
-                os.kill(proc.pid, signal.SIGKILL)
-                proc.wait()
+                _sigkill(proc)
                 return caught[0]
             os.kill(proc.pid, signal.SIGCONT)  # the rename won the race: wait for the next write
         time.sleep(0.0002)
@@ -219,7 +249,8 @@ def test_sigkill_in_the_middle_of_writes_leaves_whole_files(tmp_path):
     assert not _parts(tmp_path) and {x.name for x in tmp_path.iterdir()} == {"r.json", "r.csv"}
 
 
-_HOLDER = "import sys, time; from jaxsusp.io import run_lock; l = run_lock(sys.argv[1]); print('held', flush=True); time.sleep(600)"
+_HOLDER = ("import sys, time; from jaxsusp.io import run_lock; lock = run_lock(sys.argv[1]); "
+           "print('held', flush=True); time.sleep(600)")
 
 
 @pytest.mark.parametrize("argv", [
