@@ -275,14 +275,15 @@ class DesignProblem:
                                 ellipsoid_in_region)[0]
 
     def design_many(self, eps, rho, criterion: str = DEFAULT_CRITERION,
-                    delta: float = DEFAULT_DELTA, solver: str = "auto",
+                    delta=DEFAULT_DELTA, solver: str = "auto",
                     check_hinf: bool = True,
                     ellipsoid_in_region: bool = False) -> list[DesignResult]:
         """:meth:`design` at every (eps[j], rho[j]) (two sequences of equal length), batched.
 
         Stage 1 for all points in one :meth:`~jaxsusp.lmi.LMIEngine.solve_many`, stage 2 for
         those verified in another, with the same fallbacks as one design (a failed stage 2
-        keeps the verified stage-1 point).  A bad (ε, ρ_p) raises :class:`InputError` before
+        keeps the verified stage-1 point).  ``delta`` is one budget for all, or one per point
+        (a GA's third coordinate).  A bad (ε, ρ_p, δ) raises :class:`InputError` before
         anything is solved; ``solve_time`` is each design's share of the batch.
         """
         eps, rho = np.atleast_1d(eps), np.atleast_1d(rho)
@@ -293,7 +294,11 @@ class DesignProblem:
         if criterion != "min_gamma" and criterion not in CRITERIA:
             raise InputError(f"unknown criterion {criterion!r}; "
                              f"use min_gamma, {', '.join(CRITERIA)}")
-        if not (np.isfinite(delta) and delta >= 0):
+        try:
+            deltas = np.broadcast_to(np.asarray(delta, dtype=float), eps.shape)
+        except (TypeError, ValueError):
+            raise InputError(f"delta must be one number or one per point, got {delta!r}") from None
+        if not np.all(np.isfinite(deltas) & (deltas >= 0)):
             raise InputError(f"delta must be a finite number >= 0, got {delta}")
         E, ell = self.engine, bool(ellipsoid_in_region)
         s1s = E.solve_many(E.problem("min_gamma", ellipsoid=ell),
@@ -304,10 +309,10 @@ class DesignProblem:
         if todo:
             s2s = dict(zip(todo, E.solve_many(
                 self._stage2(criterion, ell),
-                [LMIPoint(*pts[j], gamma_cap=(1.0 + delta) * s1s[j].gamma_solver)
+                [LMIPoint(*pts[j], gamma_cap=(1.0 + deltas[j]) * s1s[j].gamma_solver)
                  for j in todo], solver, check_hinf)))
-        return [self._result(pts[j][0], pts[j][1], s1s[j], s2s.get(j), criterion, delta, ell)
-                for j in range(len(pts))]
+        return [self._result(pts[j][0], pts[j][1], s1s[j], s2s.get(j), criterion,
+                             float(deltas[j]), ell) for j in range(len(pts))]
 
     def _result(self, eps, rho, s1: Solution, s2: Solution | None, criterion, delta,
                 ell) -> DesignResult:
@@ -382,7 +387,7 @@ def design(eps: float, rho: float, criterion: str = DEFAULT_CRITERION,
                        ellipsoid_in_region, backend)[0]
 
 
-def design_many(eps, rho, criterion: str = DEFAULT_CRITERION, delta: float = DEFAULT_DELTA,
+def design_many(eps, rho, criterion: str = DEFAULT_CRITERION, delta=DEFAULT_DELTA,
                 p: PlantParams | None = None, scaling=None, solver: str = "auto",
                 ellipsoid_in_region: bool = False, backend: str = "cvxpy") -> list[DesignResult]:
     """Two-stage designs at every (eps[j], rho[j]) in one batch (see :meth:`DesignProblem.
