@@ -164,6 +164,8 @@ def _search_in(out: Path, cfg, args: argparse.Namespace) -> int:
     """The search command's work, in the locked run directory ``out``."""
     from jaxsusp.io import nan_to_none, write_atomic, write_json
 
+    from .evaluate import OBJECTIVE_SETS
+    from .frontier import frontier, frontier_json, frontier_markdown
     from .ga import run_search
     from .validation import (baselines, choose_best, markdown, plot_front, scenario_markdown, table_rows,
                              validate_front)
@@ -193,12 +195,17 @@ def _search_in(out: Path, cfg, args: argparse.Namespace) -> int:
     rows = validate_front(res.pareto, train, valid) if valid is not None else []
     best, why = choose_best(rows, cfg.objectives) if valid is not None else (None, "no validation set")
     flat = table_rows(rows, base)
+    first = OBJECTIVE_SETS[cfg.objectives][0]
+    front = frontier(res.records, cfg.envelope.names(), first)
     write_json(out / "validation.json", {"rule": why, "rows": [
         {"design": design_summary(r["design"]), "train": r["train"], "validation": r["validation"]} for r in rows],
-        "baselines": base})
+        "baselines": base, "frontier": frontier_json(front)})
     write_atomic(out / "validation.md", "# Train against validation\n\n" + markdown(flat)
                  + f"\nbest.json: {why}\n\n## Per validation scenario\n\n"
-                 + (scenario_markdown(best, base) if valid is not None else ""))
+                 + (scenario_markdown(best, base) if valid is not None else "")
+                 + "\n## What binds (training set, every certified design this run evaluated)\n\n"
+                 + frontier_markdown(front, base["paper24"]["train"][first], "paper24",
+                                     "W_k RMS" if first == "wk_rms_accel" else "RMS accel"))
     if best is not None:
         from jaxsusp.controllers import gains_json
 

@@ -5,7 +5,10 @@ A *synthesis function* has the signature ``synth(eps, rho, **options) -> dict`` 
 ``outcome`` (a :class:`jaxsusp.lmi.Status` value), ``gamma`` (float, NaN if none), ``K``
 (``(2, 6)`` gains or ``None``), ``reason`` and ``status`` (text), and optionally
 ``guaranteed_road_energy`` and ``ellipsoid_in_ts_region`` (the certificate's scope).  The real
-one is :func:`synthesize`, the single adapter to :mod:`jaxsusp.synthesis`; tests inject fakes.
+one is :data:`synthesize`, the single adapter to :mod:`jaxsusp.synthesis`; tests inject fakes.
+A synthesis object may also offer ``many(points, **options) -> list[dict]`` over points
+``(N, 3)`` = (ε, ρ_p, δ): :func:`evaluate_points` then hands each worker one chunk of the
+generation (or grid) instead of one point, so that a batched LMI backend sees the whole chunk.
 
 Every point becomes one *record*, a flat dict (one row of designs.csv), whose ``status`` is
 
@@ -14,7 +17,8 @@ Every point becomes one *record*, a flat dict (one row of designs.csv), whose ``
 * ``constrained``: certified and valid, but a constraint fails on some scenario (``reason``
   names the constraint and the scenario);
 * ``invalid``: a run left the model's validity (flags: divergence, |F_a| ≥ P_s·A_s, tyre
-  lift-off, ...);
+  lift-off, ...); ``finite`` is true when a tyre lift-off is its only fault (its metrics are
+  finite, and the GA's constraint handling and :mod:`search.frontier` use them);
 * ``infeasible`` / ``unverified``: the LMIs have no (verified) solution at this point;
 * ``error`` / ``timeout`` / ``crash``: the solve produced nothing.
 
@@ -92,7 +96,7 @@ def _scenario_set(spec: str):
 
 
 #: Options of :func:`synthesize` a search may set (``--synth NAME=VALUE``), with their parsers.
-SYNTH_OPTIONS = ("criterion", "delta", "solver", "ellipsoid_in_region")
+SYNTH_OPTIONS = ("criterion", "delta", "solver", "ellipsoid_in_region", "backend")
 
 
 def check_synth_options(options: dict) -> dict:
@@ -116,6 +120,12 @@ def check_synth_options(options: dict) -> dict:
             if str(value).lower() not in ("auto", "clarabel", "scs"):
                 raise InputError(f"solver must be auto, clarabel or scs; got {value!r}")
             out[name] = str(value).lower()
+        elif name == "backend":
+            from jaxsusp.lmi_backends import BACKENDS
+
+            if str(value).lower() not in BACKENDS:
+                raise InputError(f"backend must be one of {', '.join(BACKENDS)}; got {value!r}")
+            out[name] = str(value).lower()
         else:
             text = str(value).lower()
             if text not in ("true", "false", "1", "0", "1.0", "0.0"):
@@ -124,11 +134,8 @@ def check_synth_options(options: dict) -> dict:
     return out
 
 
-def synthesize(eps: float, rho: float, **options) -> dict:
-    """Adapter to :func:`jaxsusp.synthesis.design`: the one place that knows its API."""
-    from jaxsusp import synthesis
-
-    res = synthesis.design(float(eps), float(rho), **options)
+def _solved(res) -> dict:
+    """The synthesis-function dict of one :class:`jaxsusp.synthesis.DesignResult`."""
     scope = res.as_dict()
     return {
         "outcome": str(res.outcome.value),
@@ -136,9 +143,34 @@ def synthesize(eps: float, rho: float, **options) -> dict:
         "K": None if res.K is None else np.asarray(res.K, dtype=float).reshape(2, 6),
         "reason": str(res.reason or ""),
         "status": str(res.status or ""),
+        "solve_time": float(res.solve_time),
         "guaranteed_road_energy": scope.get("guaranteed_road_energy"),
         "ellipsoid_in_ts_region": scope.get("ellipsoid_in_ts_region"),
     }
+
+
+class Synthesize:
+    """Adapter to :mod:`jaxsusp.synthesis`: the one place that knows its API.
+
+    Called with one point it runs :func:`~jaxsusp.synthesis.design`; :meth:`many` runs
+    :func:`~jaxsusp.synthesis.design_many` over a chunk (each stage of the chunk in one batch
+    of the chosen LMI backend).  Picklable: workers receive it with their task.
+    """
+
+    def __call__(self, eps: float, rho: float, **options) -> dict:
+        from jaxsusp import synthesis
+
+        return _solved(synthesis.design(float(eps), float(rho), **options))
+
+    def many(self, points, **options) -> list[dict]:
+        from jaxsusp import synthesis
+
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        delta = np.where(np.isnan(pts[:, 2]), synthesis.DEFAULT_DELTA, pts[:, 2])  # δ per point
+        return [_solved(r) for r in synthesis.design_many(pts[:, 0], pts[:, 1], delta=delta, **options)]
+
+
+synthesize = Synthesize()
 
 
 def solve_task(synth, eps: float, rho: float, options: dict) -> dict:
@@ -147,8 +179,15 @@ def solve_task(synth, eps: float, rho: float, options: dict) -> dict:
     with warnings.catch_warnings():  # solver chatter; the result's reason says what matters
         warnings.simplefilter("ignore")
         out = dict(synth(eps, rho, **options))
-    out["solve_time"] = time.perf_counter() - t0
+    out.setdefault("solve_time", time.perf_counter() - t0)
     return out
+
+
+def solve_chunk_task(synth, points: np.ndarray, options: dict) -> list[dict]:
+    """Worker side: ``synth.many`` over a chunk of points ``(n, 3)``."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return [dict(o) for o in synth.many(points, **options)]
 
 
 def _record_from_solve(point, solved) -> dict:
@@ -269,11 +308,43 @@ def evaluate_points(points: np.ndarray, pool: SolvePool, setup: EvalSetup, synth
     if points.ndim == 2 and points.shape[1] == 2:
         points = np.column_stack([points, np.full(len(points), float(opts.get("delta", math.nan)))])
     points = points.reshape(-1, 3)
-    tasks = [(synth, e, r, {**opts, **({} if math.isnan(d) else {"delta": d})}) for e, r, d in points]
-    solved = pool.map(solve_task, tasks, on_done=on_solved)
+    if callable(getattr(synth, "many", None)):
+        solved = _solve_in_chunks(points, pool, synth, opts, on_solved)
+    else:
+        tasks = [(synth, e, r, {**opts, **({} if math.isnan(d) else {"delta": d})}) for e, r, d in points]
+        solved = pool.map(solve_task, tasks, on_done=on_solved)
     records = [_record_from_solve(pt, s) for pt, s in zip(points, solved)]
     simulate_records(records, setup)
     return records
+
+
+def _solve_in_chunks(points: np.ndarray, pool: SolvePool, synth, opts: dict, on_solved=None) -> list:
+    """One task per worker, each a chunk of the points (δ per point: its column, else the
+    options', else the synthesis default).  A chunk that fails (an exception, a timeout, a
+    crash) is re-run point by point, so that a failure is charged to the point that causes it."""
+    pts = points.copy()
+    pts[np.isnan(pts[:, 2]), 2] = float(opts.get("delta", math.nan))
+    opts = {k: v for k, v in opts.items() if k != "delta"}
+    n = max(1, min(len(pts), int(getattr(pool, "capacity", 1) or 1)))
+    chunks = [c for c in np.array_split(np.arange(len(pts)), n) if len(c)]
+
+    solved: list = [None] * len(pts)
+    results = pool.map(solve_chunk_task, [(synth, pts[c], opts) for c in chunks])
+    retry = []
+    for c, res in zip(chunks, results):
+        if isinstance(res, TaskFailure) or len(res) != len(c):
+            retry.extend(int(i) for i in c)
+            continue
+        for j, i in enumerate(c):
+            solved[int(i)] = res[j]
+            if on_solved:
+                on_solved(int(i))
+    if retry:
+        tasks = [(synth, pts[i, 0], pts[i, 1], {**opts, **({} if math.isnan(pts[i, 2]) else {"delta": pts[i, 2]})})
+                 for i in retry]
+        for i, res in zip(retry, pool.map(solve_task, tasks, on_done=lambda k: on_solved and on_solved(retry[k]))):
+            solved[i] = res
+    return solved
 
 
 def objectives(records: list[dict], setup: EvalSetup) -> tuple[np.ndarray, np.ndarray]:

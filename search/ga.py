@@ -277,5 +277,4 @@ def _generation(algo: NSGA2, pool: SolvePool, cfg: SearchConfig, synth, gen: int
     for i, r in enumerate(recs):
         r["gen"], r["index"] = gen, i
         r.pop("G", None)
-        r.pop("finite", None)
     return recs

@@ -58,7 +58,6 @@ def run_grid(eps, log_rho, pool: SolvePool, setup: EvalSetup, out_csv: str | Pat
         recs = evaluate_points(pts[start:start + chunk], pool, setup, synth, options, on_solved)
         for r in recs:  # the GA's constraint vector; the g_<name> columns carry its values
             r.pop("G", None)
-            r.pop("finite", None)
         records += recs
         if out_csv is not None:
             write_csv(out_csv, *records_table(records))
