@@ -183,8 +183,10 @@ def test_search_killed_twice_resumes_to_the_uninterrupted_run(search_ref, tmp_pa
     part = _kill_mid_write(p, d)
     assert (d / part).exists()  # the write was in flight ...
     _assert_nothing_half_written(d)  # ... and the file it replaces is whole
+    gen = json.loads((d / "checkpoint.json").read_text())["generation"]
     res, err = _finish(_start(["search", "--resume", str(d), "--json"]))
     assert "took over the lock" in err and not _parts(d) and not (d / LOCK_NAME).exists()
+    assert f"| {4 * gen}/12 [" in err  # it continued from the checkpoint (its bar starts there)
     assert _drop(res) == _drop(ref_res)
     assert _csv_without(d / "designs.csv", {"solve_time"}) == _csv_without(ref / "designs.csv", {"solve_time"})
     ck, ck_ref = (json.loads((x / "checkpoint.json").read_text()) for x in (d, ref))
@@ -213,8 +215,9 @@ def test_tune_killed_twice_resumes_to_the_uninterrupted_run(tmp_path):
     part = _kill_mid_write(p, d)
     assert (d / part).exists()
     _assert_nothing_half_written(d)
-    res, err = _finish(_start(["tune", "--resume", str(d), "--json", "--no-progress"]))
-    assert "took over the lock" in err
+    step = (json.loads(ck.read_text())["loop"] or {}).get("step", 0)
+    res, err = _finish(_start(["tune", "--resume", str(d), "--json"]))
+    assert "took over the lock" in err and step >= 1 and f"| {step}/5 [" in err  # continued from there
     assert _drop(res) == _drop(ref_res) and res["certified"]
     for name in ("history.csv", "gains.json", "validation.csv", "validation.md"):
         assert (d / name).read_bytes() == (ref / name).read_bytes(), name
