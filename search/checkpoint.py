@@ -1,12 +1,14 @@
 """Run-directory files, each written atomically (write to a temporary file, fsync, rename).
 
-A run directory holds ``checkpoint.json`` (the GA's complete state after the last finished
+A search's run directory holds ``checkpoint.json`` (the GA's complete state after the last finished
 generation, as data: the configuration, every record, and the NSGA-II state — population
 genes, objectives, constraints, ranks and crowding, the generation and evaluation counters
 and the random generator's state), ``designs.csv`` (every evaluation), ``best.json``,
 ``validation.*``, ``metadata.json`` and the Pareto plot.  A crash at any moment leaves the
 previous complete version of each file.  Opening a checkpoint runs no code (it is JSON), and
-its format is versioned, so that a library upgrade cannot strand a run silently.
+its format is versioned, so that a library upgrade cannot strand a run silently.  A grid's
+holds ``grid_checkpoint.json`` (its configuration and the records of the cells done, after
+each chunk) beside ``grid.csv``.
 """
 
 from __future__ import annotations
@@ -68,16 +70,52 @@ def load_checkpoint(run_dir: str | Path) -> dict:
             or not isinstance(state.get("config"), dict) or not isinstance(state["config"].get("generations"), int):
         raise InputError(f"--resume {run_dir}: {CHECKPOINT} is incomplete or corrupted"
                          + (f" (missing {', '.join(missing)})" if missing else ""))
-    for i, r in enumerate(state["records"]):
+    _restore_gains(state["records"], run_dir, CHECKPOINT)
+    return state
+
+
+GRID_CHECKPOINT = "grid_checkpoint.json"
+GRID_CHECKPOINT_VERSION = 1
+
+
+def save_grid_checkpoint(run_dir: str | Path, config: dict, records: list[dict]) -> Path:
+    """A grid's configuration and the records of the cells done so far, atomically (data)."""
+    payload = {"version": GRID_CHECKPOINT_VERSION, "config": _plain(config), "records": _plain(records)}
+    return write_atomic(Path(run_dir) / GRID_CHECKPOINT, json.dumps(payload) + "\n")
+
+
+def load_grid_checkpoint(run_dir: str | Path) -> dict:
+    """What :func:`save_grid_checkpoint` wrote; :class:`InputError` (one line) otherwise."""
+    path = Path(run_dir) / GRID_CHECKPOINT
+    if not Path(run_dir).is_dir():
+        raise InputError(f"--resume {run_dir}: no such directory")
+    if not path.is_file():
+        raise InputError(f"--resume {run_dir}: no {GRID_CHECKPOINT} in it (nothing to resume)")
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
+        raise InputError(f"--resume {run_dir}: {GRID_CHECKPOINT} cannot be read ({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict) or state.get("version") != GRID_CHECKPOINT_VERSION:
+        got = state.get("version") if isinstance(state, dict) else None
+        raise InputError(f"--resume {run_dir}: {GRID_CHECKPOINT} has format version {got!r}, "
+                         f"this jaxsusp reads version {GRID_CHECKPOINT_VERSION}")
+    if not isinstance(state.get("config"), dict) or not isinstance(state.get("records"), list):
+        raise InputError(f"--resume {run_dir}: {GRID_CHECKPOINT} is incomplete or corrupted")
+    _restore_gains(state["records"], run_dir, GRID_CHECKPOINT)
+    return state
+
+
+def _restore_gains(records: list, run_dir, name: str) -> None:
+    """Records' gains back to (2, 6) arrays, in place; InputError for a corrupted record."""
+    for i, r in enumerate(records):
         if not isinstance(r, dict):
-            raise InputError(f"--resume {run_dir}: {CHECKPOINT} record {i} is not an object (corrupted)")
+            raise InputError(f"--resume {run_dir}: {name} record {i} is not an object (corrupted)")
         if r.get("K") is not None:
             try:
                 r["K"] = np.asarray(r["K"], dtype=float).reshape(2, 6)
             except (TypeError, ValueError):
-                raise InputError(f"--resume {run_dir}: {CHECKPOINT} record {i} has no (2, 6) gains "
+                raise InputError(f"--resume {run_dir}: {name} record {i} has no (2, 6) gains "
                                  "(corrupted)") from None
-    return state
 
 
 def _cell(v):

@@ -80,8 +80,11 @@ def register_grid(sub) -> None:
     p.add_argument("--delta", type=number_type("--delta", lo=0, hi=100), default=None,
                    help="stage-2 gamma budget of every cell (default: the synthesis default)")
     p.add_argument("--search", metavar="DIR", help="overlay the Pareto set of this search run")
-    p.add_argument("--out", metavar="DIR", default="results/grid", help="output directory")
+    p.add_argument("--out", metavar="DIR", help="output directory (default results/grid)")
+    p.add_argument("--resume", metavar="DIR", help="continue the grid checkpointed in DIR")
+    p.add_argument("--overwrite", action="store_true", help="start afresh in a DIR that holds a grid")
     _common(p)
+    track_given(p)  # --resume refuses the options that would change the grid
     p.set_defaults(func=run_grid_cmd)
 
 
@@ -248,42 +251,84 @@ def _asdict(cfg) -> dict:
     return asdict(cfg)
 
 
+#: Options a resumed grid accepts (they do not change its cells).
+GRID_RESUME_ALLOWED = ("--out", "--workers", "--executor", "--scheduler", "--json", "--search")
+
+
+def _grid_config(args) -> dict:
+    """Everything that determines a grid's cells (saved in its checkpoint), checked."""
+    from dataclasses import asdict
+
+    from .evaluate import EvalSetup, check_synth_options
+    from .grid import GRID_EPS, GRID_LOG_RHO, grid_axes
+
+    cfg = {"n_eps": args.n_eps, "n_rho": args.n_rho, "eps_range": list(args.eps_range or GRID_EPS),
+           "log_rho_range": list(args.log_rho_range or GRID_LOG_RHO), "scenarios": args.scenarios,
+           "objectives": args.objectives, "envelope": asdict(_envelope(args)), "stiff": args.stiff,
+           "synth_options": check_synth_options(parse_assignments(args.synth, "--synth", numeric=False)),
+           "time_limit": args.time_limit}
+    if args.delta is not None:
+        cfg["synth_options"]["delta"] = args.delta
+    grid_axes(cfg["n_eps"], cfg["n_rho"], tuple(cfg["eps_range"]), tuple(cfg["log_rho_range"]))
+    EvalSetup(args.scenarios, args.objectives, _envelope(args), 1e-3, args.stiff).scenario_set()
+    return cfg
+
+
 def run_grid_cmd(args: argparse.Namespace) -> int:
     from jaxsusp.io import nan_to_none
 
-    from .evaluate import EvalSetup, check_synth_options
+    from .checkpoint import GRID_CHECKPOINT, load_grid_checkpoint, save_grid_checkpoint
+    from .evaluate import Envelope, EvalSetup
     from .executors import SolvePool
-    from .grid import GRID_EPS, GRID_LOG_RHO, grid_axes, plot_grid, read_pareto_csv, run_grid
+    from .grid import grid_axes, plot_grid, read_pareto_csv, run_grid
 
-    eps, log_rho = grid_axes(args.n_eps, args.n_rho, tuple(args.eps_range or GRID_EPS),
-                             tuple(args.log_rho_range or GRID_LOG_RHO))
-    setup = EvalSetup(args.scenarios, args.objectives, _envelope(args), 1e-3, args.stiff)
-    setup.scenario_set()
-    options = check_synth_options(parse_assignments(args.synth, "--synth", numeric=False))
-    if args.delta is not None:
-        options["delta"] = args.delta
+    if args.resume:
+        refuse_on_resume(args, GRID_RESUME_ALLOWED)
+        if args.out and Path(args.out) != Path(args.resume):
+            raise InputError("--out and --resume name different directories: give one")
+        cfg = load_grid_checkpoint(args.resume)["config"]
+    else:
+        cfg = _grid_config(args)
+    out = Path(args.resume or args.out or "results/grid")
     pareto = read_pareto_csv(args.search) if args.search else None
-    out = prepare_out_dir(Path(args.out))
-    with run_lock(out):
-        bar = _progress_bar(len(eps) * len(log_rho), 0, "grid")
-        with SolvePool(args.executor, args.workers, args.scheduler, args.time_limit,
+    out = prepare_out_dir(out, "--resume" if args.resume else "--out")
+    with run_lock(out, "--resume" if args.resume else "--out"):
+        if args.resume:
+            state = load_grid_checkpoint(out)  # again, under the lock
+            cfg, done = state["config"], state["records"]
+        elif not args.overwrite and (out / GRID_CHECKPOINT).exists():
+            raise InputError(f"{out} already holds a grid: use --resume {out}, --overwrite or another --out")
+        else:
+            done = []
+        try:
+            eps, log_rho = grid_axes(cfg["n_eps"], cfg["n_rho"], tuple(cfg["eps_range"]),
+                                     tuple(cfg["log_rho_range"]))
+            setup = EvalSetup(cfg["scenarios"], cfg["objectives"], Envelope(**cfg["envelope"]), 1e-3, cfg["stiff"])
+            options, time_limit = dict(cfg["synth_options"]), float(cfg["time_limit"])
+        except (KeyError, TypeError) as e:
+            raise InputError(f"--resume {out}: the checkpoint's configuration is not this version's "
+                             f"({type(e).__name__}: {e})") from None
+        save_grid_checkpoint(out, cfg, done)
+        bar = _progress_bar(len(eps) * len(log_rho), len(done), "grid")
+        with SolvePool(args.executor, args.workers, args.scheduler, time_limit,
                        warm_module="jaxsusp.synthesis") as pool:
             records = run_grid(eps, log_rho, pool, setup, out / "grid.csv", options=options,
-                               on_solved=lambda *a: bar.update(1))
+                               on_solved=lambda *a: bar.update(1), done=done,
+                               on_chunk=lambda recs: save_grid_checkpoint(out, cfg, recs))
         bar.close()
         png = plot_grid(records, eps, log_rho, out / "grid.png", pareto,
                         title=f"design space on scenario set {setup.scenario_set().name}")
         from .grid_dataset import write_grid_dataset
 
         nc = write_grid_dataset(records, eps, log_rho, out / "grid.nc", {
-            "scenario_set": setup.scenario_set().name, "objectives": args.objectives,
+            "scenario_set": setup.scenario_set().name, "objectives": cfg["objectives"],
             "delta": options.get("delta", "default")})
     counts: dict[str, int] = {}
     for r in records:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
     # The map shows every cell; "best" is among the cells that meet the envelope.
     ok = [r for r in records if r["status"] == "ok"]
-    key = "wk_rms_accel" if args.objectives == "comfort" else "rms_accel"
+    key = "wk_rms_accel" if cfg["objectives"] == "comfort" else "rms_accel"
     best = min(ok, key=lambda r: r[key], default=None)
     result = {"cells": len(records), "counts": counts, "csv": str(out / "grid.csv"), "png": str(png), "netcdf": str(nc),
               "best": design_summary(best) if best else None, "best_by": key}

@@ -50,17 +50,28 @@ def grid_points(eps: np.ndarray, log_rho: np.ndarray) -> np.ndarray:
 
 
 def run_grid(eps, log_rho, pool: SolvePool, setup: EvalSetup, out_csv: str | Path | None = None,
-             synth=synthesize, options: dict | None = None, chunk: int = 200, on_solved=None) -> list[dict]:
-    """Records of every grid point, in :func:`grid_points` order; ``grid.csv`` after each chunk."""
+             synth=synthesize, options: dict | None = None, chunk: int = 200, on_solved=None,
+             done: list[dict] | None = None, on_chunk=None) -> list[dict]:
+    """Records of every grid point, in :func:`grid_points` order; ``grid.csv`` after each chunk.
+
+    ``done``: the records of the first cells, from a checkpoint (the grid continues after
+    them); ``on_chunk(records)`` is called after each chunk (the command checkpoints there).
+    """
     pts = grid_points(eps, log_rho)
-    records: list[dict] = []
-    for start in range(0, len(pts), chunk):
+    records: list[dict] = list(done or [])
+    if len(records) > len(pts) or any(
+            not (math.isclose(r["eps"], e, rel_tol=1e-9) and math.isclose(r["rho"], rho, rel_tol=1e-9))
+            for r, (e, rho) in zip(records, pts)):
+        raise InputError("the checkpoint's cells are not this grid's (axes differ)")
+    for start in range(len(records), len(pts), chunk):
         recs = evaluate_points(pts[start:start + chunk], pool, setup, synth, options, on_solved)
         for r in recs:  # the GA's constraint vector; the g_<name> columns carry its values
             r.pop("G", None)
         records += recs
         if out_csv is not None:
             write_csv(out_csv, *records_table(records))
+        if on_chunk is not None:
+            on_chunk(records)
     return records
 
 
