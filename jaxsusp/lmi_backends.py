@@ -3,8 +3,9 @@
 A backend receives a compiled cvxpy problem (DPP: its cone data is an affine function of the
 Parameters), a list of parameter assignments and one rung of the retry ladder, and returns
 one :class:`Answer` per assignment.  :class:`CvxpyBackend` solves them one after the other
-with cvxpy's solvers; a batched backend (a JAX interior-point method evaluating the affine
-map for all assignments at once) fits behind the same :meth:`Backend.solve`.  A backend
+with cvxpy's solvers; ``"jax"`` (:class:`jaxsusp.lmi_ipm.JaxBackend`) reads the affine map
+once and solves all assignments in one batched barrier method, with cvxpy's ladder behind
+it for whatever it does not verify.  A backend
 never decides what is certified: the engine verifies every answer.
 """
 
@@ -115,4 +116,11 @@ class CvxpyBackend:
         return out
 
 
-BACKENDS: dict[str, Callable[[], Backend]] = {"cvxpy": CvxpyBackend}
+def _jax_backend() -> Backend:
+    """The batched JAX barrier method (imported on first use: it pulls in jax.numpy)."""
+    from .lmi_ipm import JaxBackend
+
+    return JaxBackend()
+
+
+BACKENDS: dict[str, Callable[[], Backend]] = {"cvxpy": CvxpyBackend, "jax": _jax_backend}

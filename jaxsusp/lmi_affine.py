@@ -1,0 +1,216 @@
+"""A compiled cvxpy SDP read back as bilinear coefficient tensors, for a batched solver.
+
+The engine's formulations (:mod:`jaxsusp.lmi`) are DPP: every constraint block is an affine
+function of the decision variables whose coefficients are affine in the Parameters.  With
+x ∈ Rⁿ the free coordinates of all variables and p̂ = (1, p_1, …, p_P) the flattened
+Parameter entries, every block is
+
+    F_k(x; p) = Σ_j p̂_j (C_k[j, 0] + Σ_i x_i C_k[j, i]),      C_k: (P+1, n+1, s_k, s_k)
+
+and the objective is c(p)ᵀx + c₀(p) (Minimize; Maximize is negated) or −log det G(x; p)
+(Maximize(log_det(G))), G bilinear the same way.  :func:`extract` gets the tensors
+numerically, by setting Parameter and Variable values to basis vectors and reading the
+constraint expressions' values, and then checks the bilinear model at a random (p, x) against
+cvxpy's own evaluation.  Whatever does not fit (equalities, other atoms or cones, a mismatch)
+raises :class:`Unsupported`, and the caller uses cvxpy instead: no LMI is re-derived here.
+
+Blocks (all must be ⪰ 0): ``A >> B`` gives A − B; a scalar or elementwise inequality
+``lhs <= rhs`` gives one 1×1 block rhs − lhs per entry; a variable with ``nonneg=True`` adds
+x ≥ 0 per entry.  Symmetric variables use the basis E_ii, E_ij + E_ji (i < j).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+#: The bilinear model must reproduce cvxpy's values to this relative accuracy (a few hundred
+#: rounding errors of the entries; a genuine non-bilinearity is off by O(1)).
+BILINEAR_RTOL = 1e-9
+_OK_ATTRIBUTES = {"nonneg", "symmetric", "real"}
+
+
+class Unsupported(ValueError):
+    """The formulation is not a bilinear SDP this module can read; use cvxpy."""
+
+
+@dataclass(frozen=True)
+class VarMap:
+    """Where a cvxpy variable's value lives in x: value = Σ_i x[offset + i]·basis[i]."""
+
+    offset: int
+    basis: np.ndarray  #: (m, *shape)
+
+
+@dataclass(frozen=True)
+class AffineSDP:
+    """The coefficient tensors of one formulation, grouped by block size.
+
+    ``groups`` maps a block size s to C of shape (k_s, P+1, n+1, s, s) (all blocks ⪰ 0);
+    ``c`` (P+1, n+1) is the linear objective (minimised; all zero for a log-det one);
+    ``G`` (P+1, n+1, s, s) or None: the objective is −log det G; ``sign`` is +1 for Minimize,
+    −1 for Maximize (the cvxpy objective value is sign·f₀).  ``params`` are the Parameters in
+    p̂ order, ``sizes`` their entry counts; ``vars`` maps each Variable to its coordinates.
+    """
+
+    n: int
+    groups: dict
+    c: np.ndarray
+    G: np.ndarray | None
+    sign: float
+    params: tuple
+    sizes: tuple
+    vars: dict
+
+    @property
+    def m(self) -> int:
+        """Barrier parameter: the sum of all block sizes (the duality gap is ≤ m/t)."""
+        return int(sum(s * C.shape[0] for s, C in self.groups.items()))
+
+    def phat(self, assignment) -> np.ndarray:
+        """p̂ (P+1,) of one assignment {Parameter: value}; a missing value raises."""
+        out = [np.ones(1)]
+        for par in self.params:
+            if par not in assignment:
+                raise Unsupported(f"no value for parameter {par.name()}")
+            out.append(np.asarray(assignment[par], float).reshape(-1))
+        return np.concatenate(out)
+
+    def values(self, x: np.ndarray, read) -> tuple:
+        """The variables in ``read`` at the coordinates x (n,)."""
+        return tuple(np.tensordot(x[m.offset:m.offset + len(m.basis)], m.basis, 1)
+                     for m in (self.vars[v] for v in read))
+
+
+def _basis(v: cp.Variable) -> np.ndarray:
+    shape = v.shape
+    if v.attributes.get("symmetric"):
+        k = shape[0]
+        out = []
+        for i in range(k):
+            for j in range(i, k):
+                E = np.zeros(shape)
+                E[i, j] = E[j, i] = 1.0
+                out.append(E)
+        return np.array(out)
+    size = int(np.prod(shape, dtype=int))
+    return np.eye(size).reshape((size, *shape))
+
+
+def _blocks(problem: cp.Problem):
+    """Functions of nothing that return each block's current value (after values are set)."""
+    out = []
+    for con in problem.constraints:
+        if isinstance(con, cp.constraints.PSD):
+            e = con.args[0]
+            if len(e.shape) != 2 or e.shape[0] != e.shape[1]:
+                raise Unsupported("non-square PSD constraint")
+            out.append((e.shape[0], lambda e=e: np.asarray(e.value, float)))
+        elif isinstance(con, cp.constraints.Inequality):  # lhs <= rhs: rhs − lhs ≥ 0
+            lhs, rhs = con.args
+            for k in range(int(np.prod(con.shape, dtype=int))):
+                out.append((1, lambda l=lhs, r=rhs, k=k, sh=con.shape: np.reshape(
+                    np.ravel((np.asarray(r.value, float) - np.asarray(l.value, float))
+                             * np.ones(sh))[k], (1, 1))))
+        else:
+            raise Unsupported(f"constraint {type(con).__name__}")
+    for v in problem.variables():
+        if v.attributes.get("nonneg"):
+            for k in range(v.size):
+                out.append((1, lambda v=v, k=k: np.reshape(np.ravel(v.value)[k], (1, 1))))
+    return out
+
+
+def _objective(problem: cp.Problem):
+    obj = problem.objective
+    sign = 1.0 if isinstance(obj, cp.Minimize) else -1.0
+    e = obj.args[0]
+    if sign < 0 and isinstance(e, cp.atoms.log_det):
+        G = e.args[0]
+        return sign, None, (G.shape[0], lambda: np.asarray(G.value, float))
+    if not e.is_affine() or e.size != 1:
+        raise Unsupported(f"objective {type(obj).__name__}({type(e).__name__})")
+    return sign, (lambda: sign * float(np.asarray(e.value).reshape(()))), None
+
+
+def extract(problem: cp.Problem, seed: int = 0) -> AffineSDP:
+    """The bilinear tensors of ``problem`` (restores nothing: values are left set)."""
+    variables, params = problem.variables(), problem.parameters()
+    for v in variables:
+        bad = {k for k, a in v.attributes.items() if a and k not in _OK_ATTRIBUTES}
+        if bad or not v.is_real():
+            raise Unsupported(f"variable {v.name()} with {sorted(bad) or 'complex'}")
+    for par in params:
+        if not par.is_real():
+            raise Unsupported(f"complex parameter {par.name()}")
+    bases = [_basis(v) for v in variables]
+    offsets = np.cumsum([0] + [len(b) for b in bases])
+    n = int(offsets[-1])
+    sizes = tuple(int(p.size) for p in params)
+    P = int(sum(sizes))
+    blocks = _blocks(problem)
+    sign, lin, logdet = _objective(problem)
+
+    def set_x(x):
+        for v, b, o in zip(variables, bases, offsets):
+            v.value = np.tensordot(x[o:o + len(b)], b, 1)
+
+    def set_p(p):
+        k = 0
+        for par, s in zip(params, sizes):
+            par.value = np.reshape(p[k:k + s], par.shape)
+            k += s
+
+    def evaluate():
+        mats = [f() for _, f in blocks]
+        return mats, (lin() if lin else 0.0), (logdet[1]() if logdet else None)
+
+    E = [np.zeros((P + 1, n + 1, s, s)) for s, _ in blocks]
+    c = np.zeros((P + 1, n + 1))
+    G = None if logdet is None else np.zeros((P + 1, n + 1, logdet[0], logdet[0]))
+    for j in range(P + 1):  # p = 0, then each unit vector: p̂ = (1, e_j)
+        p = np.zeros(P)
+        if j:
+            p[j - 1] = 1.0
+        set_p(p)
+        for i in range(n + 1):
+            x = np.zeros(n)
+            if i:
+                x[i - 1] = 1.0
+            set_x(x)
+            mats, f, g = evaluate()
+            for Ek, M in zip(E, mats):
+                Ek[j, i] = M
+            c[j, i] = f
+            if G is not None:
+                G[j, i] = g
+    for T in E + [c] + ([] if G is None else [G]):  # constant parts out of the others
+        T[:, 1:] -= T[:, :1]
+        T[1:] -= T[:1]
+
+    rng = np.random.default_rng(seed)  # the model must hold at a generic point
+    signs = np.concatenate([np.full(len(b), 1.0) if v.attributes.get("nonneg")
+                            else rng.choice([-1.0, 1.0], len(b)) for v, b in zip(variables, bases)])
+    p, x = rng.uniform(0.5, 2.0, P), signs * rng.uniform(0.5, 2.0, n)
+    set_p(p)
+    set_x(x)
+    mats, f, g = evaluate()
+    ph, xh = np.concatenate([[1.0], p]), np.concatenate([[1.0], x])
+    model = [np.einsum("j,i,jiab->ab", ph, xh, T) for T in E]
+    checks = list(zip(mats, model)) + [(np.array(f), ph @ c @ xh)]
+    if G is not None:
+        checks.append((g, np.einsum("j,i,jiab->ab", ph, xh, G)))
+    for direct, mod in checks:
+        scale = 1.0 + np.max(np.abs(direct))
+        if not np.all(np.isfinite(direct)) or np.max(np.abs(direct - mod)) > BILINEAR_RTOL * scale:
+            raise Unsupported("the problem is not bilinear in (parameters, variables)")
+    groups: dict = {}
+    for (s, _), T in zip(blocks, E):
+        if np.max(np.abs(T - np.swapaxes(T, -1, -2))) > 0:
+            T = 0.5 * (T + np.swapaxes(T, -1, -2))
+        groups.setdefault(s, []).append(T)
+    vars_ = {v: VarMap(int(o), b) for v, b, o in zip(variables, bases, offsets)}
+    return AffineSDP(n, {s: np.stack(Ts) for s, Ts in sorted(groups.items())}, c, G, sign,
+                     tuple(params), sizes, vars_)

@@ -1,0 +1,370 @@
+"""A batched barrier method for the engine's small SDPs, in JAX (float64, jit + vmap).
+
+Each formulation is read once into bilinear coefficient tensors (:mod:`jaxsusp.lmi_affine`):
+blocks F_k(x; p) ⪰ 0 and an objective c(p)ᵀx or −log det G(x; p).  For a batch of
+parameter assignments every member then runs the same fixed-shape iteration:
+
+* phase 1: minimise s over (x, s) with F_k(x) + s·I ≻ 0 and a box |x_i| < ``box1`` (which
+  keeps this auxiliary problem bounded), from x = 0 and s = 1 + max(0, −Gershgorin bound of
+  F_k(0)); it stops at the first iterate with s < 0 (x strictly feasible), or declares the
+  member INFEASIBLE once the barrier's dual bound s − 2m/t at a centred point is > 0;
+* phase 2: Newton on t·f₀(x) − Σ_k log det F_k(x) − Σ log(box² − x_i²) (−log det G is itself
+  a barrier term), t multiplied by :attr:`IPMOptions.mu` at each centred point, until the
+  duality-gap bound m/t (m = Σ block sizes + 2n) is below ``tol·(1 + |f₀|)``.  The box
+  (1e7 in scaled coordinates, above every Clarabel optimum seen: at most 1.8e7·… see
+  :class:`IPMOptions`) is there because the min-γ set is unbounded in (Q, Y).
+
+Newton steps by Cholesky: with F_k = L Lᵀ and W_ki = L⁻¹ F_ki L⁻ᵀ the gradient is −tr W_ki
+and the Hessian Σ_k ⟨W_ki, W_kj⟩.  The step length is the best of a fixed set of candidates
+and the damped 1/(1 + λ) (λ the Newton decrement, always feasible for a self-concordant
+barrier), judged by the exact change of the barrier function from Cholesky factors of
+I + α·Σ d_i W_ki, so that every member does the same work per iteration.  A member whose
+data or iterates are not finite stops as FAILED without touching the others (vmap: no
+reduction over the batch).  Every iterate is strictly feasible, so an answer is an interior
+point of the posed LMIs; the engine verifies it independently and falls back to cvxpy.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import partial
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .lmi_affine import AffineSDP, Unsupported, extract
+from .lmi_backends import Answer, Attempt, CvxpyBackend, TryOutcome
+
+RUNNING, OPTIMAL, INFEASIBLE, FAILED = 0, 1, 2, 3
+_WORDS = {OPTIMAL: "optimal", INFEASIBLE: "infeasible", FAILED: "failed"}
+
+
+@dataclass(frozen=True)
+class IPMOptions:
+    """Tolerances and limits (hashable: part of the jit cache key)."""
+
+    tol: float = 1e-8  #: stop when m/t ≤ tol·(1 + |f₀|)
+    mu: float = 20.0  #: t ← mu·t at each centred point
+    #: centred when the Newton decrement λ² < center.  Measured at (0.3, 1e-7), stage 1: 1e-2
+    #: never centred within 400 steps (the min-γ set is unbounded in Q, Y: on such a ray λ
+    #: stays near 1 while f₀ does not move), 0.25 took 283 steps, 1.0 201; raising t after a
+    #: fixed number of steps instead left the iterates off the path (γ 30 instead of 11.55)
+    center: float = 1.0
+    max_iter: int = 300  #: Newton steps per phase
+    box1: float = 1e4  #: phase 1's box |x_i| < box1 (any interior point will do)
+    #: phase 2's box |x_i| < box (scaled coordinates); Clarabel's stage-1 Q̃ reached 1.8e7 at
+    #: (0.05, 1e-7) on a flat optimum, its stage-2 Q̃ at most 2e6 on the points tried
+    box: float = 1e7
+    t0_gap: float = 0.01  #: the first t gives a gap bound m/t of at most this·(1 + |f₀(z₀)|)
+    debug: bool = False  #: print every Newton step (development only)
+
+
+# ---------------------------------------------------------------------------------------------
+# One member (vmapped by the caller)
+
+
+def _chol(M):
+    """Lower Cholesky factor of a stack (..., s, s); a non-PD member fails :func:`_pd`."""
+    return jnp.linalg.cholesky(M)
+
+
+def _pd(L):
+    """Whether the factor is that of a PD matrix (per stack member, over the last two axes)."""
+    d = jnp.diagonal(L, axis1=-2, axis2=-1)
+    return jnp.all(jnp.isfinite(d) & (d > 0), axis=-1)
+
+
+def _tril_inv(L):
+    """L⁻¹ of a lower-triangular stack (..., s, s)."""
+    eye = jnp.broadcast_to(jnp.eye(L.shape[-1]), L.shape)
+    return jax.scipy.linalg.solve_triangular(L, eye, lower=True)
+
+
+def _blocks_at(Fs, x):
+    """Value of every block group at x: [(k, s, s)] from Fs [(k, n+1, s, s)]."""
+    return [F[:, 0] + jnp.einsum("i,kiab->kab", x, F[:, 1:]) for F in Fs]
+
+
+def _logdet_terms(Fs, x):
+    """−Σ_k log det F_k(x): value, gradient (n,), Hessian (n, n), PD flag and the W_ki.
+
+    W_ki = L⁻¹ F_ki L⁻ᵀ (k, n, s, s) per group: the line search reuses them.
+    """
+    n = x.shape[0]
+    val, g, H, ok, Ws = 0.0, jnp.zeros(n), jnp.zeros((n, n)), True, []
+    for F, M in zip(Fs, _blocks_at(Fs, x)):
+        L = _chol(M)
+        ok = ok & jnp.all(_pd(L))
+        Li = _tril_inv(L)
+        W = jnp.einsum("kab,kibc,kdc->kiad", Li, F[:, 1:], Li)
+        V = W.reshape(W.shape[0], n, -1)
+        val = val - 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)))
+        g = g - jnp.einsum("kiaa->i", W)
+        H = H + jnp.einsum("kia,kja->ij", V, V)
+        Ws.append(W)
+    return val, g, H, ok, Ws
+
+
+def _newton_step(H, gr):
+    """−H⁻¹g by Cholesky of the Jacobi-scaled D·H·D (D = diag(H)^-½) plus a 1e-12 ridge.
+
+    Scaled, because the diagonal of H spans many decades here (Q̃ entries up to 1e7, γ² near
+    1e2): a ridge relative to the largest entry swamped the small-curvature directions and left
+    phase 1 of stage 2 creeping (s down by 0.2 per full Newton step, 300 steps, no answer).
+    """
+    dg = jnp.diagonal(H)
+    d = 1.0 / jnp.sqrt(jnp.where(dg > 0, dg, 1.0))
+    Hs = d[:, None] * H * d[None, :] + 1e-12 * jnp.eye(H.shape[0])
+    return -d * jax.scipy.linalg.cho_solve((_chol(Hs), True), d * gr)
+
+
+#: Step lengths tried along each Newton direction, besides the damped 1/(1 + λ).  The damped
+#: step alone stays feasible but needed 300 to 500 steps per solve; the best of these (by the
+#: exact change of t·f₀ + barrier, from Cholesky factors of I + αD) cuts that several-fold.
+_ALPHAS = (1.0, 0.8, 0.6, 0.4, 0.25, 0.12, 0.05)
+
+
+def _phi_change(Ws, d, alphas):
+    """−Σ_k log det(I + α·D_k), D_k = Σ_i d_i W_ki, for each α (na,): +inf where not PD."""
+    out = jnp.zeros(alphas.shape)
+    for W in Ws:
+        D = jnp.einsum("i,kiab->kab", d, W)
+        M = jnp.eye(D.shape[-1]) + alphas[:, None, None, None] * D[None]
+        L = _chol(M)
+        ld = 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diagonal(L, axis1=-2, axis2=-1))), axis=(-2, -1))
+        out = out + jnp.where(jnp.all(_pd(L), axis=-1), -ld, jnp.inf)
+    return out
+
+
+def _barrier(Fs, c, G, m, z0, opts: IPMOptions, phase1: bool):
+    """The barrier method from the strictly feasible z0; returns (z, status, iterations, f₀).
+
+    Phase 1 (``phase1``): the last coordinate of z is s, the objective is s (c = e_s), the box
+    |z_i| < R on the others is part of the barrier, and the stopping rules are phase 1's.
+    """
+    R = opts.box1 if phase1 else opts.box
+    n = z0.shape[0]
+    box = jnp.append(jnp.ones(n - 1), 0.0) if phase1 else jnp.ones(n)
+
+    def _room(z):
+        """R ∓ z on the boxed coordinates, 1 on s (so that s never meets the box)."""
+        return (jnp.where(box > 0, R - z, 1.0), jnp.where(box > 0, R + z, 1.0))
+
+    def parts(z):
+        """((f₀, ∇f₀, ∇²f₀, W of G), (∇, ∇², all blocks PD, W of the blocks)) at z."""
+        _, g, H, ok, Ws = _logdet_terms(Fs, z)
+        if True:
+            u, v = _room(z)
+            g = g + box * (1.0 / u - 1.0 / v)
+            H = H + jnp.diag(box * (1.0 / u**2 + 1.0 / v**2))
+            ok = ok & jnp.all((u > 0) & (v > 0))
+        if G is None:
+            f = (c[1:] @ z + c[0], c[1:], jnp.zeros_like(H), None)
+        else:
+            gv, gg, gH, gok, gW = _logdet_terms([G[None]], z)
+            f, ok = (gv, gg, gH, gW), ok & gok
+        return f, (g, H, ok, Ws)
+
+    def change(z, d, t, fpart, Ws, alphas):
+        """Exact change of t·f₀ + barrier along z + α·d for each α (+inf outside)."""
+        out = _phi_change(Ws, d, alphas)
+        if True:
+            u, v = (r[None] for r in _room(z))
+            a = alphas[:, None] * d[None] * box[None]
+            ok = jnp.all((a < u) & (-a < v), axis=1)
+            out = out + jnp.where(ok, -jnp.sum(box * (jnp.log1p(-a / u) + jnp.log1p(a / v)),
+                                               axis=1), jnp.inf)
+        if G is None:
+            return out + t * alphas * (c[1:] @ d)
+        return out + t * _phi_change(fpart[3], d, alphas)
+
+    (fv, fg, fH, _), (bg, bH, _, _) = parts(z0)
+    # t₀ minimising the Newton decrement of t·f₀ + barrier at z0 (Boyd & Vandenberghe 11.3.1)
+    a, b = _newton_step(bH, fg), _newton_step(bH, bg)
+    t0 = jnp.clip(-(fg @ b) / jnp.minimum(fg @ a, -1e-300), 1e-6, 1e6)
+    t0 = jnp.where(jnp.isfinite(t0), t0, 1.0)
+    # ... but no smaller than a start gap m/t₀ of t0_gap·(1 + |f₀|): at the analytic centre of a
+    # wide box phase 1 wandered for 30 steps, and phase 2 then started from γ² ≈ 8e5
+    t0 = jnp.maximum(t0, m / (opts.t0_gap * (1.0 + jnp.abs(fv))))
+
+    def body(state):
+        z, t, it, _ = state
+        fpart, (bg, bH, ok, Ws) = parts(z)
+        fv, fg, fH = fpart[:3]
+        d = _newton_step(t * fH + bH, t * fg + bg)
+        gap = m / t
+        near = centred = -(t * fg + bg) @ d < opts.center
+        if phase1:
+            new = jnp.where(z[-1] < 0.0, OPTIMAL,
+                            jnp.where(near & (z[-1] - 2.0 * gap > 0.0), INFEASIBLE, RUNNING))
+        else:
+            new = jnp.where(near & (gap <= opts.tol * (1.0 + jnp.abs(fv))), OPTIMAL, RUNNING)
+        t = jnp.where(centred & (new == RUNNING), t * opts.mu, t)
+        gr = t * fg + bg
+        d = _newton_step(t * fH + bH, gr)
+        lam = jnp.sqrt(jnp.maximum(-gr @ d, 0.0))
+        alphas = jnp.append(jnp.array(_ALPHAS), 1.0 / (1.0 + lam))
+        dphi = change(z, d, t, fpart, Ws, alphas)
+        alpha = alphas[jnp.argmin(jnp.where(jnp.isfinite(dphi), dphi, jnp.inf))]
+        finite = ok & jnp.isfinite(lam) & jnp.all(jnp.isfinite(d)) & jnp.isfinite(fv)
+        new = jnp.where(finite, new, FAILED)
+        z = jnp.where(new == RUNNING, z + alpha * d, z)
+        if opts.debug:
+            jax.debug.print("{p} it {i} t {t:.3e} f0 {f:.8e} lam {l:.3e} alpha {a:.3f} s {s:.3e} "
+                            "st {st}", p=int(phase1), i=it, t=t, f=fv, l=lam, a=alpha, s=z[-1],
+                            st=new)
+        return z, t, it + 1, new.astype(jnp.int32)
+
+    def cond(state):
+        return (state[3] == RUNNING) & (state[2] < opts.max_iter)
+
+    ok0 = jnp.all(jnp.isfinite(z0))
+    state = (jnp.where(ok0, z0, 0.0), t0, jnp.int32(0),
+             jnp.where(ok0, RUNNING, FAILED).astype(jnp.int32))
+    z, _, it, status = jax.lax.while_loop(cond, body, state)
+    return z, jnp.where(status == RUNNING, FAILED, status), it, parts(z)[0][0]
+
+
+def _gershgorin(M):
+    """A lower bound on each eigenvalue of a symmetric stack (k, s, s): min_i M_ii − Σ|M_ij|."""
+    d = jnp.diagonal(M, axis1=-2, axis2=-1)
+    return jnp.min(2.0 * d - jnp.sum(jnp.abs(M), axis=-1), axis=-1)
+
+
+def _solve(groups, c, G, phat, m: int, opts: IPMOptions):
+    """Phase 1, then phase 2, for one member from its p̂ (P+1,).
+
+    Returns x (n,), status, Newton steps of both phases, f₀(x).
+    """
+    Fs = [jnp.einsum("j,kjiab->kiab", phat, C) for C in groups]
+    cm = phat @ c
+    Gm = None if G is None else jnp.einsum("j,jiab->iab", phat, G)
+    n = cm.shape[0] - 1
+    finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in Fs + [cm]
+                                + ([] if Gm is None else [Gm])]))
+    Fs = [jnp.where(finite, F, 0.0) for F in Fs]
+    # phase 1 on z = (x, s): every block gets + s·I; start x = 0, s above every block's Gershgorin bound
+    Fa = [jnp.concatenate([F, jnp.broadcast_to(jnp.eye(F.shape[-1]), (F.shape[0], 1)
+                                               + F.shape[-2:])], 1) for F in Fs]
+    s0 = 1.0 + jnp.maximum(0.0, -jnp.min(jnp.array([jnp.min(_gershgorin(F[:, 0])) for F in Fs])))
+    e_s = jnp.zeros(n + 2).at[-1].set(1.0)
+    z1, st1, it1, _ = _barrier(Fa, e_s, None, m + 2 * n, jnp.append(jnp.zeros(n), s0),
+                               opts, True)
+    x, st2, it2, f0 = _barrier(Fs, cm, Gm, m + 2 * n, z1[:-1], opts, False)
+    status = jnp.where(st1 == OPTIMAL, st2, st1)
+    return x, jnp.where(finite, status, FAILED), it1 + jnp.where(st1 == OPTIMAL, it2, 0), f0
+
+
+# ---------------------------------------------------------------------------------------------
+# Batches
+
+
+@partial(jax.jit, static_argnames=("m", "opts"))
+def _solve_batch(groups, c, G, phat, m: int, opts: IPMOptions):
+    """:func:`_solve` vmapped over the rows of p̂ (B, P+1); float64 throughout."""
+    return jax.vmap(lambda p: _solve(groups, c, G, p, m, opts))(phat)
+
+
+def _bucket(b: int) -> int:
+    """Batch sizes are padded to a power of two (≥ 8), so that few shapes are compiled."""
+    return max(8, 1 << (b - 1).bit_length())
+
+
+@dataclass(frozen=True)
+class Result:
+    """A batch's raw outcome: x (B, n), status (B,) codes, Newton steps (B,), f₀ (B,)."""
+
+    x: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    f0: np.ndarray
+
+
+class BatchedSDP:
+    """One formulation's tensors on the device, and its batched solve."""
+
+    def __init__(self, sdp: AffineSDP, opts: IPMOptions = IPMOptions()):
+        self.sdp, self.opts = sdp, opts
+        with jax.enable_x64(True):
+            self._groups = [jnp.asarray(C) for C in sdp.groups.values()]
+            self._c = jnp.asarray(sdp.c)
+            self._G = None if sdp.G is None else jnp.asarray(sdp.G)
+
+    def solve(self, phat: np.ndarray) -> Result:
+        """Solve for every row of ``phat`` (B, P+1); rows may hold NaN (that row FAILS)."""
+        phat = np.asarray(phat, float)
+        B = phat.shape[0]
+        pad = np.repeat(phat[:1], _bucket(B) - B, axis=0) if B else phat
+        with jax.enable_x64(True):
+            out = _solve_batch(self._groups, self._c, self._G,
+                               jnp.asarray(np.concatenate([phat, pad])), self.sdp.m, self.opts)
+            x, st, it, f0 = (np.asarray(a)[:B] for a in out)
+        return Result(x, st, it, self.sdp.sign * f0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The engine's backend
+
+
+class JaxBackend:
+    """:class:`~jaxsusp.lmi_backends.Backend` with the batched barrier method as first rung.
+
+    Ladder: 'auto' = JAX, then cvxpy's (Clarabel rungs, SCS) for whatever did not verify;
+    'jax' = JAX alone; 'clarabel' / 'scs' = cvxpy's rungs alone.  A formulation that
+    :func:`~jaxsusp.lmi_affine.extract` cannot read gets FAILED answers at the JAX rung
+    (the next rungs then solve it), so nothing a client builds is refused.
+    """
+
+    name = "jax"
+
+    def __init__(self, opts: IPMOptions = IPMOptions()):
+        self.opts = opts
+        self._cvxpy = CvxpyBackend()
+        self._compiled: dict = {}  # id(problem) → (problem, BatchedSDP or the reason why not)
+
+    def attempts(self, solver: str) -> Sequence[Attempt]:
+        name = "AUTO" if solver is None else str(solver).upper()
+        if name == "JAX":
+            return [Attempt("JAX")]
+        if name == "AUTO":
+            return [Attempt("JAX"), *self._cvxpy.attempts("auto")]
+        return self._cvxpy.attempts(solver)
+
+    def batched(self, problem) -> BatchedSDP | str:
+        """The formulation's tensors (extracted once per problem), or why it cannot be read."""
+        key = id(problem)
+        if key not in self._compiled:
+            try:
+                got: BatchedSDP | str = BatchedSDP(extract(problem), self.opts)
+            except Unsupported as e:
+                got = str(e)
+            self._compiled[key] = (problem, got)
+        return self._compiled[key][1]
+
+    def solve(self, problem, assignments, attempt, read) -> list[Answer]:
+        if attempt.solver != "JAX":
+            return self._cvxpy.solve(problem, assignments, attempt, read)
+        t0 = time.perf_counter()
+        S = self.batched(problem)
+        if isinstance(S, str):
+            return [Answer(TryOutcome.FAILED, f"unsupported formulation ({S})")] * len(assignments)
+        rows = []
+        for a in assignments:
+            try:
+                rows.append(S.sdp.phat(a))
+            except (Unsupported, ValueError, TypeError):  # a member without usable values
+                rows.append(np.full(1 + sum(S.sdp.sizes), np.nan))
+        res = S.solve(np.array(rows).reshape(len(rows), -1))
+        dt = (time.perf_counter() - t0) / max(len(assignments), 1)  # the batch's share
+        out = []
+        for x, st, it in zip(res.x, res.status, res.iterations):
+            word = f"{_WORDS.get(int(st), 'failed')} ({int(it)} Newton steps)"
+            if st == OPTIMAL:
+                out.append(Answer(TryOutcome.SOLVED, word, S.sdp.values(x, read), dt))
+            else:
+                out.append(Answer(TryOutcome.INFEASIBLE if st == INFEASIBLE else
+                                  TryOutcome.FAILED, word, seconds=dt))
+        return out

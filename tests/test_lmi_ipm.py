@@ -1,0 +1,161 @@
+"""The batched JAX backend: read-back of the formulations, answers against Clarabel, checks.
+
+Every JAX answer here is judged by an independent computation: the eigenvalues of the
+assembled (19) and (23) matrices (numpy, original coordinates, Jacobi-equilibrated as in
+:mod:`jaxsusp.verify`), and Clarabel's optimum of the same compiled problem.  One batch size (8) is used
+throughout so that each formulation compiles once.
+"""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from jaxsusp.lmi import LMIEngine, LMIPoint, Status
+from jaxsusp.lmi_affine import Unsupported, extract
+from jaxsusp.lmi_ipm import INFEASIBLE, OPTIMAL, BatchedSDP
+from jaxsusp.verify import definiteness_margin, lmi19, lmi23, verify_gains, verify_gains_many
+
+PAPER = (0.516, 3.98e-5)
+POINTS = [PAPER, (0.9, 1e-5), (0.1, 1e-5), (0.5, 1e-3), (0.3, 1e-4), (0.7, 3e-5),
+          (0.2, 2e-4), (0.6, 1e-5)]
+
+
+@pytest.fixture(scope="module")
+def engines():
+    return LMIEngine(backend="jax"), LMIEngine()
+
+
+@pytest.fixture(scope="module")
+def stage1(engines):
+    J, C = engines
+    f = J.problem()
+    S = J.backend.batched(f.problem)
+    ph = np.array([S.sdp.phat(J.assign(f, LMIPoint(*p))) for p in POINTS])
+    return f, S, ph, S.solve(ph)
+
+
+def test_extraction_reproduces_cvxpy_at_random_points(engines):
+    """The bilinear tensors give each block's value as cvxpy evaluates it, at fresh points."""
+    J, _ = engines
+    f = J.problem()
+    sdp = extract(f.problem)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        pt = LMIPoint(rng.uniform(0.1, 0.9), 10 ** rng.uniform(-6, -3))
+        a = J.assign(f, pt)
+        for par, v in a.items():
+            par.value = v
+        x = rng.normal(size=sdp.n)
+        x[sdp.vars[J.mu].offset] = abs(x[sdp.vars[J.mu].offset])
+        x[sdp.vars[J.g].offset] = abs(x[sdp.vars[J.g].offset])
+        for v in f.problem.variables():
+            v.value = sdp.values(x, [v])[0]
+        ph, xh = sdp.phat(a), np.concatenate([[1.0], x])
+        psd = [c for c in f.problem.constraints if isinstance(c, cp.constraints.PSD)]
+        model = [M for s, C in sdp.groups.items() if s > 1
+                 for M in np.einsum("j,i,kjiab->kab", ph, xh, C)]
+        direct = sorted((c.args[0].value for c in psd), key=lambda M: M.shape[0])
+        model = sorted(model, key=lambda M: M.shape[0])
+        for D, M in zip(direct, model):
+            np.testing.assert_allclose(M, D, rtol=1e-10, atol=1e-10 * np.abs(D).max())
+
+
+def test_extraction_refuses_an_equality():
+    x = cp.Variable(2)
+    prob = cp.Problem(cp.Minimize(cp.sum(x)), [x[0] == 1, x >= 0])
+    with pytest.raises(Unsupported):
+        extract(prob)
+
+
+def test_stage1_matches_clarabel_and_is_feasible_by_eigenvalues(engines, stage1):
+    """γ* within 1e-3 of Clarabel's where both answer, and every JAX answer strictly inside
+    (19) and (23) by the eigenvalues of the matrices assembled in original coordinates."""
+    J, C = engines
+    f, S, _, res = stage1
+    ok = res.status == OPTIMAL
+    assert ok.sum() >= len(POINTS) // 2, res.status
+    for j in np.flatnonzero(ok):
+        Qt, mu, g, Y1, Y2 = S.sdp.values(res.x[j], [J.Q, J.mu, J.g] + J.Y)
+        T = J.T
+        Q = T[:, None] * Qt * T[None, :]
+        Y = [Yi * T[None, :] for Yi in (Y1, Y2)]
+        e, r = POINTS[j]
+        d = J.data
+        for A, Yi in zip(d.A, Y):
+            # Jacobi-equilibrated (a congruence: same inertia); raw SI entries span 1e-10…1e9
+            assert definiteness_margin(lmi19(A, d.B1, d.B2, d.C, Q, Yi, mu, np.sqrt(g), e))[1] < 0
+            assert definiteness_margin(lmi23(Q, Yi, e, r, d.ulim))[0] > -1e-9
+        ref = C.solve(C.problem(), LMIPoint(e, r))
+        assert ref.verified
+        assert np.sqrt(g) == pytest.approx(ref.gamma_solver, rel=1e-3)
+
+
+def test_solve_many_verifies_or_falls_back(engines):
+    """Through the engine every point verifies (JAX, or Clarabel behind it), and each verdict
+    is the independent check's on the shipped gains."""
+    J, _ = engines
+    sols = J.solve_many(J.problem(), [LMIPoint(*p) for p in POINTS])
+    assert all(s.verified for s in sols)
+    d = J.data
+    for s in sols:
+        v = verify_gains(d.A, d.B1, d.B2, d.C, d.ulim, s.Q, s.K, s.mu, s.gamma, s.eps, s.rho)
+        assert v.ok and v.margin19 == s.verification.margin19
+
+
+def test_gamma_cap_below_the_optimum_is_not_verified(engines, stage1):
+    """A cap under γ* leaves no feasible point: the JAX rung alone must not report one."""
+    J, C = engines
+    f2 = J.problem("min_gamma", gamma_cap=True)
+    ref = C.solve(C.problem(), LMIPoint(*PAPER))
+    sols = J.solve_many(f2, [LMIPoint(*PAPER, gamma_cap=0.9 * ref.gamma_solver)] * 8,
+                        solver="jax")
+    assert not any(s.verified for s in sols)
+    res = J.backend.batched(f2.problem).solve(np.array(
+        [J.backend.batched(f2.problem).sdp.phat(
+            J.assign(f2, LMIPoint(*PAPER, gamma_cap=0.9 * ref.gamma_solver)))] * 8))
+    assert not np.any(res.status == OPTIMAL)
+    assert np.all((res.status == INFEASIBLE) | (res.status != OPTIMAL))
+
+
+def test_a_poisoned_member_leaves_the_others_alone(stage1):
+    f, S, ph, res = stage1
+    bad = ph.copy()
+    bad[3] = np.nan
+    got = S.solve(bad)
+    assert got.status[3] not in (OPTIMAL,)
+    keep = [j for j in range(len(POINTS)) if j != 3]
+    np.testing.assert_array_equal(got.status[keep], res.status[keep])
+    np.testing.assert_array_equal(got.x[keep], res.x[keep])
+
+
+def test_verify_many_equals_one_at_a_time(engines):
+    """The stacked check gives each certificate the numbers of the one-point check."""
+    _, C = engines
+    sols = [C.solve(C.problem(), LMIPoint(*p)) for p in POINTS[:3]]
+    d = C.data
+    Q = np.array([s.Q for s in sols])
+    K = np.array([s.K for s in sols])
+    K[1] *= 1.0 + 1e-3  # one that fails
+    many = verify_gains_many(d.A, d.B1, d.B2, d.C, d.ulim, Q, K, [s.mu for s in sols],
+                             [s.gamma for s in sols], [s.eps for s in sols],
+                             [s.rho for s in sols])
+    for j, s in enumerate(sols):
+        one = verify_gains(d.A, d.B1, d.B2, d.C, d.ulim, Q[j], K[j], s.mu, s.gamma, s.eps, s.rho)
+        np.testing.assert_equal(one.as_dict(), many[j].as_dict())  # NaN equal to NaN
+    assert many[0].ok and not many[1].ok
+
+
+def test_certify_paper24_matches_clarabel():
+    from jaxsusp.controllers import PRESETS, gains_array
+
+    K = gains_array(PRESETS["paper24"]["K1"], PRESETS["paper24"]["K2"])
+    J, C = LMIEngine(fixed_gains=True, backend="jax"), LMIEngine(fixed_gains=True)
+    pt = LMIPoint(*PAPER, K=K)
+    ref = C.solve(C.problem(), pt)
+    got = J.solve_many(J.problem(), [pt] * 8)
+    assert ref.verified and all(s.verified for s in got)
+    for s in got:
+        assert s.gamma == pytest.approx(ref.gamma, rel=1e-3)
+    assert got[0].status is Status.VERIFIED
