@@ -364,3 +364,23 @@ def test_make_controller_reads_a_gains_file_once(tmp_path, monkeypatch):
     assert reads == [f] and float(c.sector) == 0.9
     d = json.loads(real(f))
     np.testing.assert_array_equal(np.asarray(c.K), np.array([d["K1"], d["K2"]]))
+
+
+def test_tune_resumed_from_each_steps_checkpoint_equals_the_uninterrupted_loop():
+    """tune() resumed from the checkpoint of every step (written to JSON and read back) makes
+    the same steps, history, gains and γ as the loop that was never stopped."""
+    from jaxsusp.controllers import load_gains
+    from jaxsusp.tune import TuneConfig, roads_scenarios, tune
+
+    cfg = TuneConfig(0.516, 3.98e-5, steps=3, scenarios=roads_scenarios("paper", 0.2), objective="rms")
+    K0, states = load_gains("paper24"), []
+    ref = tune(K0, cfg, on_checkpoint=lambda st: states.append(json.dumps(st)))
+    assert [json.loads(st)["step"] for st in states] == [1, 2, 3] and ref.certified
+    for st in states:
+        state, seen = json.loads(st), []
+        res = tune(K0, cfg, resume=state, on_step=lambda k, info: seen.append(k))
+        assert seen[0] == state["step"]  # continued, not restarted
+        assert json.dumps(res.history) == json.dumps(ref.history)
+        np.testing.assert_array_equal(res.K, ref.K)
+        assert (res.gamma, res.accepted, res.rejected, res.retracted, res.best_loss) == \
+            (ref.gamma, ref.accepted, ref.rejected, ref.retracted, ref.best_loss)
