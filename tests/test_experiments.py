@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import jaxsusp as js
@@ -139,8 +140,9 @@ def test_tune_tradeoff_quick(tmp_path):
 @pytest.mark.slow
 def test_demo_with_a_short_search(tmp_path):
     """demo.py with the search options of a short run: the run directory and the time
-    histories are written, and best.json (if any design met the envelope) certifies by the
-    suite's own Schur-complement and python-control checks."""
+    histories are written, and best.json (a design met the loosened envelope) is the gains of
+    its row in designs.csv and certifies by the suite's own Schur-complement and
+    python-control checks."""
     from test_synthesis import check_independently
 
     from jaxsusp.synthesis import certify
@@ -156,6 +158,11 @@ def test_demo_with_a_short_search(tmp_path):
     assert best.exists(), r.stdout[-2000:]
     b = json.loads(best.read_text())
     K = js.load_gains(str(best))
+    # best.json is one of the search's designs: the gains of its row in designs.csv.
+    with open(search / "designs.csv") as fh:
+        row = next(r for r in csv.DictReader(fh) if float(r["eps"]) == b["eps"] and float(r["rho"]) == b["rho"])
+    K_row = [[float(row[f"K{i}_{j}"]) for j in range(1, 7)] for i in (1, 2)]
+    np.testing.assert_allclose(K, np.array(K_row), rtol=1e-12)
     c = certify(K[0], K[1], b["eps"], b["rho"])
     check_independently(c)
     assert c.gamma <= b["gamma"] * (1 + 1e-4)
