@@ -5,11 +5,11 @@ module is the host-side scheduler around it:
 
 * the solver per gain set: RK4 at ``dt / substeps``, the substep count from the closed-loop
   spectra (:mod:`jaxsusp.stepsize`); gain sets that would need more than
-  :data:`RK4_SUBSTEP_LIMIT` RK4 substeps (or are too stiff for
-  :data:`~jaxsusp.stepsize.MAX_SUBSTEPS`) go to the fixed-step implicit
+  :data:`RK4_SUBSTEP_LIMIT` RK4 substeps go to the fixed-step implicit
   :class:`~jaxsusp.solvers.Rosenbrock` path, whose cost per member is bounded (a few times an
-  ordinary member's), or to diffrax's Kvaerno5 with ``stiff="adaptive"``, or come back
-  flagged with ``stiff="flag"``; :func:`solver_histogram` counts the members per path;
+  ordinary member's); those too stiff for :data:`~jaxsusp.stepsize.MAX_SUBSTEPS` take it
+  too, or diffrax's Kvaerno5 (``stiff="adaptive"``), or come back flagged
+  (``stiff="flag"``); :func:`solver_histogram` counts the members per path;
 * a batch is split into groups of equal substep count, each group one ``jit(vmap(rollout))``
   call, padded to a bucket size so that a genetic algorithm's varying group sizes reuse
   compiled code, cut into chunks, and sharded over the local devices (on a CPU, one XLA host
@@ -96,10 +96,12 @@ _ROS2, _ADAPTIVE, _FLAGGED = -100, -200, -300
 
 def _route(sub: np.ndarray, stiff: str) -> np.ndarray:
     """Per member: its RK4 substep count, or ``_ROS2``/``_ADAPTIVE``; ``_FLAGGED`` for the
-    unstable and non-finite (sub < 0) and, with ``stiff="flag"``, the stiff."""
-    stiff_ = (sub == 0) | (sub > RK4_SUBSTEP_LIMIT)
+    unstable and non-finite (sub < 0).  ``stiff`` decides only for the members beyond
+    :data:`~jaxsusp.stepsize.MAX_SUBSTEPS` (sub = 0); those between
+    :data:`RK4_SUBSTEP_LIMIT` and it take ROS2 whatever ``stiff`` says, as RK4 integrated
+    them before, so that ``stiff="flag"`` flags no more members than it used to."""
     code = {"implicit": _ROS2, "adaptive": _ADAPTIVE, "flag": _FLAGGED}[stiff]
-    return np.where(sub < 0, _FLAGGED, np.where(stiff_, code, sub))
+    return np.where(sub < 0, _FLAGGED, np.where(sub == 0, code, np.where(sub > RK4_SUBSTEP_LIMIT, _ROS2, sub)))
 
 
 def _solver(route: int):
@@ -205,11 +207,11 @@ def simulate_batch(
     as numpy; with ``paired`` the plant and road stacks share one scenario axis S (the s-th
     plant on the s-th road) and the shape is ``(S, N)``.  One member that diverges is flagged in its own entry; the others are unaffected.
     Members with non-finite gains (``FLAG_NONFINITE``) or an unstable unsaturated closed loop
-    (``FLAG_UNSTABLE``) are not integrated: their metrics are NaN.  Members too stiff
-    for RK4 within :data:`RK4_SUBSTEP_LIMIT` substeps go to the fixed-step Rosenbrock path
-    (``stiff="implicit"``, bounded cost), to diffrax's adaptive Kvaerno5
-    (``stiff="adaptive"``, unbounded cost) or are flagged ``FLAG_TOO_STIFF``
-    (``stiff="flag"``).  :func:`solver_histogram` says which members take which path.
+    (``FLAG_UNSTABLE``) are not integrated: their metrics are NaN.  Members that need more
+    than :data:`RK4_SUBSTEP_LIMIT` RK4 substeps take the fixed-step Rosenbrock path (bounded
+    cost); those beyond :data:`~jaxsusp.stepsize.MAX_SUBSTEPS` do too with
+    ``stiff="implicit"``, go to diffrax's adaptive Kvaerno5 with ``stiff="adaptive"``
+    (accurate, unbounded cost), or are flagged ``FLAG_TOO_STIFF`` with ``stiff="flag"``.  :func:`solver_histogram` says which members take which path.
     """
     require_x64()
     K = np.asarray(K, dtype=float)

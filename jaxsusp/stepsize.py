@@ -19,8 +19,9 @@ import numpy as np
 from .model import input_matrix, membership, state_matrix
 from .params import PlantParams
 
-#: Largest substep count the fixed-step path accepts; stiffer designs go to the implicit
-#: solver (or are flagged, with ``simulate_batch(..., stiff="flag")``).
+#: Largest RK4 substep count the table returns; stiffer designs get 0 and go to the stiff
+#: path that ``simulate_batch(..., stiff=...)`` names (the scheduler already sends designs
+#: beyond ``jaxsusp.simulate.RK4_SUBSTEP_LIMIT`` to the fixed-step Rosenbrock path).
 MAX_SUBSTEPS = 128
 #: Fraction of the RK4 stability limit actually used.
 SAFETY = 0.8

@@ -75,3 +75,20 @@ def test_solver_histogram_counts_every_member(plant, stiff_gains):
     assert hist[f"ros2x{ROSENBROCK_SUBSTEPS}"] == 1 and hist["nonfinite"] == 1 and hist["unstable"] == 1
     assert solver_histogram(plant, K, stiff="flag")["too_stiff"] == 1
     assert solver_histogram(plant, K, stiff="adaptive")["adaptive"] == 1
+
+
+def test_members_between_the_limits_take_ros2_in_every_mode(plant, road, reference):
+    """A set needing 48 RK4 substeps (paper27 with 1.5× its spool gain) costs ~16× an ordinary
+    member on RK4, so it takes ROS2 in every mode (``stiff="flag"`` flags only sets beyond
+    MAX_SUBSTEPS, as before); its result matches DOP853."""
+    K = js.load_gains("paper27")
+    K[:, 5] *= 1.5
+    sub = int(batch_substeps(plant, K[None], 1e-3)[0])
+    assert RK4_SUBSTEP_LIMIT < sub <= 128
+    for stiff in ("implicit", "adaptive", "flag"):
+        assert solver_histogram(plant, K[None], stiff=stiff) == {f"ros2x{ROSENBROCK_SUBSTEPS}": 1}
+    m = js.simulate_batch(plant, K[None], road, duration=1.0, stiff="flag")
+    ref, _ = reference(("fast-p27x1.5",), plant, "fuzzy", K, road, duration=1.0)
+    assert bool(m.valid[0])
+    assert m.rms_accel[0] == pytest.approx(ref["rms_accel"], rel=2e-5)
+    assert m.rms_zs[0] == pytest.approx(ref["rms_zs"], rel=2e-5)
