@@ -238,6 +238,9 @@ def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: Solve
                              f"({type(e).__name__}: {e})") from None
         algo = restore_algorithm(cfg, state["algorithm"])
         records, gen = list(state["records"]), int(state["generation"])
+        # designs.csv follows the checkpoint: a kill between the two writes left it a
+        # generation behind, and a finished run resumed runs no generation to rewrite it.
+        write_csv(Path(out_dir) / "designs.csv", *records_table(records))
     else:
         cfg.check()
         algo, records, gen = make_algorithm(cfg), [], 0

@@ -384,3 +384,17 @@ def test_tune_resumed_from_each_steps_checkpoint_equals_the_uninterrupted_loop()
         np.testing.assert_array_equal(res.K, ref.K)
         assert (res.gamma, res.accepted, res.rejected, res.retracted, res.best_loss) == \
             (ref.gamma, ref.accepted, ref.rejected, ref.retracted, ref.best_loss)
+
+
+def test_resume_mends_a_designs_csv_left_behind_its_checkpoint(search_ref, tmp_path):
+    """Killed between the checkpoint's write and designs.csv's, after the last generation:
+    the resumed run (no generation left to run) still writes every record."""
+    import shutil
+
+    d = tmp_path / "run"
+    shutil.copytree(search_ref[0], d)
+    rows = (d / "designs.csv").read_text().splitlines(keepends=True)
+    (d / "designs.csv").write_text("".join(rows[:-4]))  # the last generation's 4 records lost
+    res, _ = _finish(_start(["search", "--resume", str(d), "--json"]))
+    assert (d / "designs.csv").read_bytes() == (search_ref[0] / "designs.csv").read_bytes()
+    assert res["evaluations"] == 12 and _drop(res) == _drop(search_ref[1])
