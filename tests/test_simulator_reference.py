@@ -10,7 +10,7 @@ from jaxsusp.simulate import _run_one, substeps_of
 from jaxsusp.solvers import Adaptive
 
 CASES = [("passive", None), ("skyhook", None), ("fuzzy", "paper24"), ("fuzzy", "paper26"), ("fuzzy", "paper27")]
-RTOL = 5e-3  # the 0.5 %; measured agreement is ~1e-7
+RTOL = 5e-3  # 0.5 %; measured agreement is ~1e-7
 
 
 def _reference_peak_zs(ref_states, road, dt=1e-3):
