@@ -81,6 +81,8 @@ def register_grid(sub) -> None:
                    help="stage-2 gamma budget of every cell (default: the synthesis default)")
     p.add_argument("--search", metavar="DIR", help="overlay the Pareto set of this search run")
     p.add_argument("--out", metavar="DIR", help="output directory (default results/grid)")
+    p.add_argument("--chunk", type=number_type("--chunk", lo=1, hi=100000, integer=True), default=200,
+                   help="cells solved and simulated between checkpoints (default 200)")
     p.add_argument("--resume", metavar="DIR", help="continue the grid checkpointed in DIR")
     p.add_argument("--overwrite", action="store_true", help="start afresh in a DIR that holds a grid")
     _common(p)
@@ -252,7 +254,7 @@ def _asdict(cfg) -> dict:
 
 
 #: Options a resumed grid accepts (they do not change its cells).
-GRID_RESUME_ALLOWED = ("--out", "--workers", "--executor", "--scheduler", "--json", "--search")
+GRID_RESUME_ALLOWED = ("--out", "--workers", "--executor", "--scheduler", "--json", "--search", "--chunk")
 
 
 def _grid_config(args) -> dict:
@@ -313,7 +315,7 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
         with SolvePool(args.executor, args.workers, args.scheduler, time_limit,
                        warm_module="jaxsusp.synthesis") as pool:
             records = run_grid(eps, log_rho, pool, setup, out / "grid.csv", options=options,
-                               on_solved=lambda *a: bar.update(1), done=done,
+                               on_solved=lambda *a: bar.update(1), done=done, chunk=args.chunk,
                                on_chunk=lambda recs: save_grid_checkpoint(out, cfg, recs))
         bar.close()
         png = plot_grid(records, eps, log_rho, out / "grid.png", pareto,

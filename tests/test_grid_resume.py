@@ -56,3 +56,34 @@ def test_grid_refuses_a_second_fresh_run_options_on_resume_and_a_bad_checkpoint(
     p = grid("--resume", str(d))
     assert p.returncode == 2 and "cannot be read" in p.stderr
     assert (d / "grid_checkpoint.json").read_bytes() == before
+
+
+@pytest.mark.slow
+def test_grid_killed_after_a_checkpoint_resumes_to_the_uninterrupted_cells(tmp_path):
+    """A real SIGKILL of the grid process once its checkpoint holds some cells, not all."""
+    import signal
+    import time
+
+    full = tmp_path / "full"
+    assert grid(*ARGS, "--out", str(full)).returncode == 0
+    want = cells(full)
+    d = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "jaxsusp.cli", "grid", *ARGS, "--chunk", "1", "--out", str(d)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ck, t_end = d / "grid_checkpoint.json", time.monotonic() + 600
+    while not (ck.exists() and 1 <= len(json.loads(ck.read_text())["records"]) < 4):
+        assert proc.poll() is None and time.monotonic() < t_end, "the grid ended before a partial checkpoint"
+        time.sleep(0.01)
+    kids = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    proc.kill()
+    proc.wait()
+    for pid in kids:  # its solver pool would outlive it
+        try:
+            os_kill = __import__("os").kill
+            os_kill(int(pid), signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert 1 <= len(cells(d)) < 4
+    p = grid("--resume", str(d), "--chunk", "3", "--json")
+    assert p.returncode == 0, p.stderr[-1500:]
+    assert cells(d) == want
