@@ -2,7 +2,8 @@
 the re-simulation of a search's non-dominated designs on held-out scenarios.
 
 A *summary* (one dict per controller) holds, per scenario, the W_k RMS and the metrics the
-envelope constrains, and over the set the means of :data:`search.evaluate.MEAN_METRICS`,
+envelope constrains, and over the set :func:`search.evaluate.set_metrics` (means, and the
+worst scenario for peaks),
 the worst saturation and certificate violation, and whether every envelope constraint holds.
 """
 
@@ -11,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from jaxsusp.controllers import PRESETS, Passive, Skyhook, load_gains
-from .evaluate import MEAN_METRICS, EvalSetup, Envelope, envelope_margins
+from .evaluate import EvalSetup, Envelope, envelope_margins, set_metrics
 
 PER_SCENARIO = ("wk_rms_accel", "rms_accel", "rms_tyre_ratio", "saturation_fraction", "cert_violation",
                 "max_force", "max_deflection", "peak_tyre_load", "road_energy", "valid")
@@ -20,7 +21,7 @@ PER_SCENARIO = ("wk_rms_accel", "rms_accel", "rms_tyre_ratio", "saturation_fract
 def _summary(m, j: int, sset, envelope: Envelope, margins: np.ndarray) -> dict:
     """Summary of member ``j`` of metrics ``m`` (arrays (S, N)) on scenario set ``sset``;
     ``margins`` (C, S, N) from :func:`search.evaluate.envelope_margins`."""
-    out = {k: float(np.mean(np.asarray(getattr(m, k))[:, j])) for k in MEAN_METRICS}
+    out = set_metrics(m, j)
     g = margins[:, :, j]  # (C, S)
     names = envelope.names()
     per = {}

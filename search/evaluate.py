@@ -52,6 +52,17 @@ OBJECTIVE_SETS = {
 #: Metrics recorded as means over the scenarios.
 MEAN_METRICS = ("wk_rms_accel", "rms_accel", "rms_tyre_ratio", "saturation_fraction", "cert_violation",
                 "peak_accel", "rms_zs", "max_voltage", "max_force", "max_deflection", "ts_violation")
+#: Of these, the peaks are aggregated over a set by their worst scenario (a "max |F_a|" over the
+#: set is the largest force on any road); the rest by the mean over the scenarios.
+WORST_METRICS = ("peak_accel", "max_voltage", "max_force", "max_deflection")
+
+
+def set_metrics(m, j: int) -> dict:
+    """Set-level values of member ``j`` of metrics ``m`` (arrays (S, N)): mean or worst."""
+    return {k: float((np.max if k in WORST_METRICS else np.mean)(np.asarray(getattr(m, k))[:, j]))
+            for k in MEAN_METRICS}
+
+
 #: Value given to unranked records without finite metrics (pymoo needs finite numbers).
 PENALTY = 1e6
 
@@ -275,8 +286,7 @@ def simulate_records(records: list[dict], setup: EvalSetup) -> None:
     margins = envelope_margins(m, sset, setup.envelope)  # (C, S, N)
     for j, i in enumerate(idx):
         r = records[i]
-        for k in MEAN_METRICS:
-            r[k] = float(np.mean(getattr(m, k)[:, j]))
+        r.update(set_metrics(m, j))
         r["worst_saturation"] = float(np.max(m.saturation_fraction[:, j]))
         r["worst_cert_violation"] = float(np.max(m.cert_violation[:, j]))
         for s, sc in enumerate(sset.names):

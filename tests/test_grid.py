@@ -5,8 +5,8 @@ The grid's solve loop is not tested here, only what it writes: a 2 × 2 grid of 
 designs on the short scenario set.  Measured on it: the worst max |F_a| over the two
 scenarios of the four cells is 495, 418, 505 and 455 N (road (25) is the worse), so a 470 N
 limit leaves two cells ranked and turns two constrained, among them the cell that is best
-without the limit.  The records' ``max_force`` is the mean over the scenarios of each one's
-max |F_a| (like the other recorded metrics); the limit applies to every scenario.
+without the limit.  The records' ``max_force`` is the worst scenario's max |F_a| (peaks are
+aggregated by their worst scenario, RMS values by the mean); the limit applies to every scenario.
 """
 
 from __future__ import annotations
@@ -90,4 +90,4 @@ def test_grid_best_cell_is_under_the_force_limit_by_scipy(grid_run):
         forces.append(ref["max_force"])
     assert max(forces) <= LIMIT
     assert LIMIT * (1 + float(row["g_force"])) == pytest.approx(max(forces), rel=5e-3)
-    assert best["max_force"] == pytest.approx(np.mean(forces), rel=5e-3)
+    assert best["max_force"] == pytest.approx(np.max(forces), rel=5e-3)
