@@ -230,6 +230,7 @@ def _tune_in(out: Path, cfg, K0, start: str, valid, args, ck: dict | None) -> in
     result["before"] = {k: m.to_dict(0)[k] for k in METRICS}
     result["after"] = {k: m.to_dict(1)[k] for k in METRICS} if K_after is not None else None
     rows = [] if valid is None else scenario_rows(K0, K_out, eps, [train, valid])
+    result["validation"] = None  # the key is always there: null with --no-validate
     if rows:
         header = list(rows[0])
         write_csv(out / "validation.csv", header, [[r[k] for k in header] for r in rows])
