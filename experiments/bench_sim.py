@@ -5,10 +5,10 @@ element-wise noise (seeded); paper24 sits close to its stability margin, and ±2
 element-wise noise makes about 40 % of such sets unstable, which the simulator flags without
 integrating, which would flatter the throughput.  Each row reports the batch's solver
 histogram (members per RK4 substep count / stiff path).  A second table prices each path
-per member against the ordinary (paper24-like) one: paper26- and paper27-like sets (RK4 at
-12 and 24 substeps) and stiff sets (spool gain ×2000, the ROS2 path).  Prints the device and
-a table, writes results/bench_sim.json; ``--json`` prints one JSON line; ``--quick``: a 0.5 s
-horizon and small sizes, under 30 s.
+per member against the ordinary (paper24-like) one: paper26-like sets (RK4 at 12
+substeps), paper27-like ones (24 RK4 substeps: the ROS2 path) and stiff sets (spool gain
+×2000, ROS2 too).  Prints the device and the tables, writes results/bench_sim.json;
+``--json`` prints one JSON line; ``--quick``: a 0.5 s horizon and small sizes, under 30 s.
 
     python experiments/bench_sim.py [--quick] [--json] [--sizes 1 256 4096]
 """
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n-paths", type=int, help="members per batch in the path-cost table (default 256, quick 32)")
     ap.add_argument("--out", default="results/bench_sim.json")
     args = ap.parse_args(argv)
-    sizes = args.sizes or ([1, 64, 256] if args.quick else [1, 256, 4096])
+    sizes = args.sizes or ([1, 256] if args.quick else [1, 256, 4096])
     duration = args.duration or (0.5 if args.quick else 5.0)
     p, road = js.plant_params(), js.paper_road()
     n_ref = args.n_ref or (1 if args.quick else 4)

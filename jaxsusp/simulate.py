@@ -42,14 +42,16 @@ from .stepsize import substeps_for
 __all__ = ["simulate", "simulate_batch", "substeps_of", "solver_histogram", "Trajectory"]
 
 #: RK4 substep counts above this go to the Rosenbrock path.  Measured (experiments/
-#: bench_sim.py, 256 members, road (25)): RK4 at 24 substeps costs ~10× RK4 at 3 (the
-#: median design's count), ROS2 at 16 substeps ~6×; beyond 24, RK4 would break the bound of
-#: 10× the median member that a batch promises.
-RK4_SUBSTEP_LIMIT = 24
-#: ROS2 substeps per sample interval on the stiff path: 62.5 µs steps.  Measured against
-#: scipy (5 s of road (25)): RMS acceleration within 6e-6 for paper26/paper27 (RK4 gets
-#: 1e-9), and within 1e-6 of Radau for a spool gain of −4e7 (pole −1.3e7 s⁻¹).
-ROSENBROCK_SUBSTEPS = 16
+#: bench_sim.py, batches of 256 alike members, 5 s of road (25), 2 cores): per member, RK4 at
+#: 12 substeps costs 5.4× RK4 at 3 (the median design's count), at 24 about 11.5× (more than
+#: the 8× of its arithmetic): beyond 12, RK4 would break the bound of 10× the median member
+#: that a batch promises.
+RK4_SUBSTEP_LIMIT = 12
+#: ROS2 substeps per sample interval on the stiff path: 125 µs steps.  Measured against
+#: scipy (5 s of road (25)): RMS metrics within 2.3e-5…3.9e-5 for paper26/paper27 (RK4 gets
+#: 1e-9; ROS2 is second order: 16 substeps gave 6e-6…1e-5 at twice the cost, 13× an
+#: ordinary member), and within 2.5e-5 of Radau for a spool gain of −4e7 (1 s).
+ROSENBROCK_SUBSTEPS = 8
 
 
 @partial(jax.jit, static_argnames=("solver", "n_steps", "dt", "record"))
@@ -115,7 +117,7 @@ def _solver(route: int):
 def solver_histogram(p: PlantParams, K: Float[Array, "N 2 6"], dt: float = DEFAULT_DT,
                      plant_batched: bool = False, stiff: str = "implicit") -> dict[str, int]:
     """How :func:`simulate_batch` would integrate N gain sets: counts per path, e.g.
-    ``{"rk4x3": 4000, "rk4x12": 90, "ros2x16": 6, "unstable": 2}`` (``rk4xS``: RK4 with S
+    ``{"rk4x3": 4000, "rk4x12": 90, "ros2x8": 6, "unstable": 2}`` (``rk4xS``: RK4 with S
     substeps per sample; ``ros2xS``: the stiff path; ``adaptive``: Kvaerno5; ``unstable``,
     ``nonfinite``, ``too_stiff``: flagged, not integrated)."""
     K = np.asarray(K, dtype=float)

@@ -24,9 +24,9 @@ def stiff_gains():
 
 
 def test_ros2_stiff_member_matches_radau(plant, road, reference, stiff_gains):
-    """A stiff member in a batch with an ordinary one: the batch sends it to ROS2 (16 steps
-    per ms), whose RMS metrics match Radau (rtol 1e-8) to 2e-5 (measured 6e-7…6e-6) and its
-    peaks to 5e-4 (measured 1.1e-4 and 5.5e-5), and the ordinary member keeps RK4's agreement
+    """A stiff member in a batch with an ordinary one: the batch sends it to ROS2 (8 steps per
+    ms), whose RMS metrics match Radau (rtol 1e-8) to 1e-4 (measured 4e-8…2.5e-5) and its
+    peaks to 1e-3 (measured up to 4.3e-4), and the ordinary member keeps RK4's agreement
     with DOP853 (1e-6)."""
     K = np.stack([stiff_gains, js.load_gains("paper24")])
     assert solver_histogram(plant, K) == {"rk4x3": 1, f"ros2x{ROSENBROCK_SUBSTEPS}": 1}
@@ -37,7 +37,7 @@ def test_ros2_stiff_member_matches_radau(plant, road, reference, stiff_gains):
     assert bool(m.valid[0]) and bool(m.valid[1])
     for key in ("rms_accel", "rms_zs", "rms_tyre_load", "max_deflection", "max_force"):
         peak = key.startswith("max")
-        assert getattr(m, key)[0] == pytest.approx(ref[key], rel=5e-4 if peak else 2e-5), key
+        assert getattr(m, key)[0] == pytest.approx(ref[key], rel=1e-3 if peak else 1e-4), key
         assert getattr(m, key)[1] == pytest.approx(ref24[key], rel=1e-6), key
 
 
@@ -72,14 +72,16 @@ def test_solver_histogram_counts_every_member(plant, stiff_gains):
     sub = batch_substeps(plant, K, 1e-3)
     for s in sub[(sub > 0) & (sub <= RK4_SUBSTEP_LIMIT)]:
         assert hist[f"rk4x{s}"] == int(np.sum(sub == s))
-    assert hist[f"ros2x{ROSENBROCK_SUBSTEPS}"] == 1 and hist["nonfinite"] == 1 and hist["unstable"] == 1
+    # ROS2: paper27 (24 RK4 substeps, above the limit) and the stiff set (beyond 128).
+    assert int(np.sum(sub > RK4_SUBSTEP_LIMIT)) == 1 and int(np.sum(sub == 0)) == 1
+    assert hist[f"ros2x{ROSENBROCK_SUBSTEPS}"] == 2 and hist["nonfinite"] == 1 and hist["unstable"] == 1
     assert solver_histogram(plant, K, stiff="flag")["too_stiff"] == 1
     assert solver_histogram(plant, K, stiff="adaptive")["adaptive"] == 1
 
 
 def test_members_between_the_limits_take_ros2_in_every_mode(plant, road, reference):
-    """A set needing 48 RK4 substeps (paper27 with 1.5× its spool gain) costs ~16× an ordinary
-    member on RK4, so it takes ROS2 in every mode (``stiff="flag"`` flags only sets beyond
+    """A set needing 48 RK4 substeps (paper27 with 1.5× its spool gain) would cost over 20× an
+    ordinary member on RK4, so it takes ROS2 in every mode (``stiff="flag"`` flags only sets beyond
     MAX_SUBSTEPS, as before); its result matches DOP853."""
     K = js.load_gains("paper27")
     K[:, 5] *= 1.5
@@ -90,5 +92,5 @@ def test_members_between_the_limits_take_ros2_in_every_mode(plant, road, referen
     m = js.simulate_batch(plant, K[None], road, duration=1.0, stiff="flag")
     ref, _ = reference(("fast-p27x1.5",), plant, "fuzzy", K, road, duration=1.0)
     assert bool(m.valid[0])
-    assert m.rms_accel[0] == pytest.approx(ref["rms_accel"], rel=2e-5)
-    assert m.rms_zs[0] == pytest.approx(ref["rms_zs"], rel=2e-5)
+    assert m.rms_accel[0] == pytest.approx(ref["rms_accel"], rel=1e-4)
+    assert m.rms_zs[0] == pytest.approx(ref["rms_zs"], rel=1e-4)
