@@ -72,8 +72,9 @@ class LowRankJacobian(eqx.Module):
     dependent ``rows`` only (this plant: the f·x6 term in row 5 and the valve voltage in
     row 6).  Then I − γhJ = M − U·Vᵀ with M = I − γhA inverted once per run, U = γh·[e_r]
     and Vᵀ = [d_r]ᵀ from one vector-Jacobian product per row, and the ROS2 solves are
-    Woodbury's with a 2×2 system per step, instead of a batched 6×6 LU (measured: the LU's
-    LAPACK calls made a ROS2 step cost ~14 RK4 substeps; see experiments/bench_sim.py).
+    Woodbury's with a 2×2 system per step, instead of a batched 6×6 LU (measured on 256
+    vmapped members, one CPU core: ROS2 at 4 steps per ms cost 14× RK4 at 3 steps with the
+    LU's LAPACK calls, 1.9× with this solve, the same states to 1e-15).
     """
 
     A: jax.Array
