@@ -8,8 +8,17 @@
   after the other, the baseline for a batched backend).
 
 Each mode is timed for the default two-stage design (logdet, δ = 0.1) and for stage 1 alone
-(min_gamma).  Only designs whose certificate verified count.  Prints a table, writes
-``results/bench_lmi.json``; ``--json`` prints one JSON line; ``--quick`` is short.
+(min_gamma).  Only designs whose certificate verified count.
+
+Then the batched JAX backend (:mod:`jaxsusp.lmi_ipm`) against Clarabel, side by side in one
+run on the same points (the search's range ε ∈ [0.05, 0.95], log10 ρ_p ∈ [−7, −3], and the
+paper's region): ``design_many`` with ``backend="jax"`` (the barrier method, Clarabel for
+what it does not verify) and with ``backend="cvxpy"``, both in this one process; per point
+the relative difference of γ* and of the stage-2 optimum (log det Q̃, scaled coordinates) and
+whether the verdicts agree; the JAX time with and without its compilation.
+
+Prints a table and the device, writes ``results/bench_lmi.json``; ``--json`` prints one JSON
+line; ``--quick`` is short.
 """
 
 from __future__ import annotations
@@ -27,11 +36,67 @@ import numpy as np
 _P = None
 
 
-def points(n: int, seed: int = 0) -> list[tuple[float, float]]:
-    """n (ε, ρ_p) pairs, ε ∈ [0.1, 0.9], log10 ρ_p ∈ [-5, -3] (the paper's region)."""
+def points(n: int, seed: int = 0, eps=(0.1, 0.9), log_rho=(-5, -3)) -> list[tuple[float, float]]:
+    """n (ε, ρ_p) pairs, ε ∈ eps, log10 ρ_p ∈ log_rho (default: the paper's region)."""
     rng = np.random.default_rng(seed)
     return [(float(e), float(10 ** r)) for e, r in
-            zip(rng.uniform(0.1, 0.9, n), rng.uniform(-5, -3, n))]
+            zip(rng.uniform(*eps, n), rng.uniform(*log_rho, n))]
+
+
+#: The search's range of (ε, log10 ρ_p), and the paper's region.
+REGIONS = {"search": ((0.05, 0.95), (-7, -3)), "paper": ((0.1, 0.9), (-5, -3))}
+
+
+def _logdet_scaled(r, T) -> float:
+    """log det Q̃ (the stage-2 objective, scaled coordinates) of a verified design."""
+    return float(np.linalg.slogdet(r.Q)[1] - 2.0 * np.sum(np.log(T)))
+
+
+def _rel(a, b) -> float:
+    return float(abs(a - b) / max(abs(b), 1e-300))
+
+
+def compare_jax(pts, criterion: str = "logdet") -> dict:
+    """design_many with backend jax vs cvxpy on the same points, side by side."""
+    from jaxsusp.synthesis import DesignProblem
+
+    J, C = DesignProblem(backend="jax"), DesignProblem(backend="cvxpy")
+    eps, rho = np.array(pts).T
+    t = time.perf_counter()
+    J.design_many(eps, rho, criterion)  # compiles (one shape per stage and batch bucket)
+    t_first = time.perf_counter() - t
+    t = time.perf_counter()
+    rj = J.design_many(eps, rho, criterion)
+    t_jax = time.perf_counter() - t
+    C.design_many(eps[:1], rho[:1], criterion)  # cvxpy's compile outside the clock
+    t = time.perf_counter()
+    rc = C.design_many(eps, rho, criterion)
+    t_cvx = time.perf_counter() - t
+    T = J.engine.T
+    both = [(a, b) for a, b in zip(rj, rc) if a.verified and b.verified]
+    d_gamma = [_rel(a.gamma_star, b.gamma_star) for a, b in both]
+    two = [(a, b) for a, b in both if a.criterion == b.criterion == criterion != "min_gamma"]
+    d_obj = [_rel(_logdet_scaled(a, T), _logdet_scaled(b, T)) for a, b in two] \
+        if criterion == "logdet" else []
+    by = {}
+    for a in rj:  # which rung delivered each JAX-backend design (its last stage)
+        by[a.solver or a.status] = by.get(a.solver or a.status, 0) + 1
+    n_ok_j, n_ok_c = sum(a.verified for a in rj), sum(b.verified for b in rc)
+    return {
+        "criterion": criterion, "designs": len(pts),
+        "jax_verified": n_ok_j, "cvxpy_verified": n_ok_c,
+        "jax_seconds": round(t_jax, 3), "jax_seconds_with_compile": round(t_first, 3),
+        "cvxpy_seconds": round(t_cvx, 3),
+        "jax_verified_per_s": round(n_ok_j / t_jax, 2),
+        "cvxpy_verified_per_s": round(n_ok_c / t_cvx, 2),
+        "verdict_agreement": float(np.mean([a.verified == b.verified for a, b in zip(rj, rc)])),
+        "gamma_star_rel_diff_max": max(d_gamma, default=None),
+        "gamma_star_rel_diff_median": float(np.median(d_gamma)) if d_gamma else None,
+        "stage2_rel_diff_max": max(d_obj, default=None),
+        "stage2_rel_diff_median": float(np.median(d_obj)) if d_obj else None,
+        "stage2_compared": len(d_obj),
+        "jax_rungs": by,
+    }
 
 
 def _init():
@@ -96,11 +161,13 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="few designs (a smoke run)")
     ap.add_argument("--json", action="store_true", help="print one JSON line")
     ap.add_argument("--out", default="results/bench_lmi.json")
+    ap.add_argument("--only-jax", action="store_true",
+                    help="skip the rebuild/param/pool/many rows (the JAX comparison only)")
     args = ap.parse_args(argv)
     n_rebuild, n = (4, 16) if args.quick else (20, 120)
     workers = len(os.sched_getaffinity(0))
     rows = []
-    for criterion in ("logdet", "min_gamma"):
+    for criterion in () if args.only_jax else ("logdet", "min_gamma"):
         for mode, fn, m in (("rebuild", lambda p: run_rebuild(p, criterion), n_rebuild),
                             ("param", lambda p: run_param(p, criterion), n),
                             (f"pool{workers}", lambda p: run_pool(p, criterion, workers), n),
@@ -113,11 +180,32 @@ def main(argv=None) -> int:
                 r = rows[-1]
                 print(f"{criterion:9s} {mode:8s} {r['verified']:4d}/{m:<4d} verified  "
                       f"{r['seconds']:7.2f} s  {r['verified_per_s']:7.2f} verified designs/s")
-    out = {"workers": workers, "quick": args.quick, "rows": rows}
+    import jax
+
+    device = str(jax.devices()[0])
+    n_cmp = 8 if args.quick else 100
+    jax_rows = []
+    for region, (er, lr) in REGIONS.items():
+        if args.quick and region != "search":
+            continue
+        # stage 1 alone (min_gamma) too on the search's range: the JAX rung's own share
+        for criterion in ("logdet", "min_gamma") if region == "search" else ("logdet",):
+            r = {"region": region, **compare_jax(points(n_cmp, 1, er, lr), criterion)}
+            jax_rows.append(r)
+            if not args.json:
+                print(f"jax vs cvxpy, {region}, {criterion} ({r['designs']} points): "
+                      f"{r['jax_verified_per_s']} vs {r['cvxpy_verified_per_s']} verified "
+                      f"designs/s; verdicts agree {r['verdict_agreement']:.0%}; gamma* rel diff "
+                      f"max {r['gamma_star_rel_diff_max']}, stage 2 max "
+                      f"{r['stage2_rel_diff_max']}; rungs {r['jax_rungs']}")
+    out = {"workers": workers, "quick": args.quick, "device": device, "rows": rows,
+           "jax": jax_rows}
+    from jaxsusp.io import nan_to_none, write_json
+
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+    write_json(args.out, out)
     if args.json:
-        print(json.dumps(out))
+        print(json.dumps(nan_to_none(out)))
     return 0
 
 

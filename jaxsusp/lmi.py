@@ -387,17 +387,30 @@ class LMIEngine:
         return dict(Q=Q, K=K, Y=K @ Q, mu=float(mu), gamma_solver=g_sol,
                     gamma=g_sol * (1.0 + GAMMA_MARGIN))
 
+    def _scaled(self, s: Solution | None) -> tuple | None:
+        """A verified solution's (Q̃, μ, g, Ỹ...) in the solver's coordinates (or None)."""
+        if s is None or not s.verified:
+            return None
+        T = self.T
+        vals = [s.Q / (T[:, None] * T[None, :]), s.mu, s.gamma_solver**2]
+        return tuple(vals if self.fixed_gains else vals + [s.Y[i : i + 1] / T[None, :]
+                                                           for i in range(2)])
+
     def solve(self, form: Formulation, pt: LMIPoint, solver: str = "auto",
               check_hinf: bool = True) -> Solution:
         """:meth:`solve_many` for one point."""
         return self.solve_many(form, [pt], solver, check_hinf)[0]
 
     def solve_many(self, form: Formulation, points: Sequence[LMIPoint], solver: str = "auto",
-                   check_hinf: bool = True) -> list[Solution]:
+                   check_hinf: bool = True,
+                   start: Sequence[Solution | None] | None = None) -> list[Solution]:
         """The verified-solve policy: each rung of the ladder for the points still open.
 
         A point is done at its first answer that passes :meth:`verify`.  Never raises for an
-        infeasible or numerically failed point: its :class:`Solution` says so.
+        infeasible or numerically failed point: its :class:`Solution` says so.  ``start``
+        (optional, per point): a verified solution of this engine whose (Q, μ, g, Y) the backend
+        may begin from (stage 2 from stage 1's point); it changes where a solve starts, never
+        what is accepted.
         """
         attempts = self.backend.attempts(solver)
         read = [self.Q, self.mu, self.g] + ([] if self.fixed_gains else self.Y)
@@ -406,8 +419,9 @@ class LMIEngine:
         for att in attempts:
             if not pending:
                 break
+            hint = {} if start is None else {"start": [self._scaled(start[i]) for i in pending]}
             answers = self.backend.solve(form.problem, [self.assign(form, points[i])
-                                                        for i in pending], att, read)
+                                                        for i in pending], att, read, **hint)
             t0 = time.perf_counter()
             solved = [(i, ans) for i, ans in zip(pending, answers)
                       if ans.outcome is TryOutcome.SOLVED]

@@ -78,6 +78,17 @@ class AffineSDP:
             out.append(np.asarray(assignment[par], float).reshape(-1))
         return np.concatenate(out)
 
+    def coordinates(self, values) -> np.ndarray:
+        """x (n,) from {Variable: value}; variables not given are 0 (least squares per basis)."""
+        x = np.zeros(self.n)
+        for v, val in values.items():
+            if v in self.vars:
+                m = self.vars[v]
+                B = m.basis.reshape(len(m.basis), -1).T
+                x[m.offset:m.offset + len(m.basis)] = np.linalg.lstsq(
+                    B, np.asarray(val, float).reshape(-1), rcond=None)[0]
+        return x
+
     def values(self, x: np.ndarray, read) -> tuple:
         """The variables in ``read`` at the coordinates x (n,)."""
         return tuple(np.tensordot(x[m.offset:m.offset + len(m.basis)], m.basis, 1)

@@ -60,8 +60,12 @@ class Backend(Protocol):
         """The retry ladder for ``solver`` ('auto' or one name); InputError if unknown."""
 
     def solve(self, problem: cp.Problem, assignments: Sequence[Mapping], attempt: Attempt,
-              read: Sequence[cp.Variable]) -> list[Answer]:
-        """One :class:`Answer` per assignment (Parameter → value), values of ``read``."""
+              read: Sequence[cp.Variable], start=None) -> list[Answer]:
+        """One :class:`Answer` per assignment (Parameter → value), values of ``read``.
+
+        ``start``: optional per assignment, values of ``read`` (or None) a backend may begin
+        from (a hint: an interior-point backend uses it where it is strictly feasible).
+        """
 
 
 #: Clarabel's exponential cone (logdet) sometimes stops with a NumericalError at default
@@ -91,7 +95,7 @@ class CvxpyBackend:
             raise InputError(f"unknown solver {solver!r}; use auto, {', '.join(SOLVERS)}")
         return [a for name in order for a in _LADDER[name]]
 
-    def solve(self, problem, assignments, attempt, read):
+    def solve(self, problem, assignments, attempt, read, start=None):
         out = []
         for values in assignments:
             for par, v in values.items():

@@ -139,13 +139,13 @@ def _phi_change(Ws, d, alphas):
     return out
 
 
-def _barrier(Fs, c, G, m, z0, opts: IPMOptions, phase1: bool):
+def _barrier(Fs, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
     """The barrier method from the strictly feasible z0; returns (z, status, iterations, f₀).
 
     Phase 1 (``phase1``): the last coordinate of z is s, the objective is s (c = e_s), the box
     |z_i| < R on the others is part of the barrier, and the stopping rules are phase 1's.
     """
-    R = opts.box1 if phase1 else opts.box
+    R = (opts.box1 if phase1 else opts.box) if R is None else R
     n = z0.shape[0]
     box = jnp.append(jnp.ones(n - 1), 0.0) if phase1 else jnp.ones(n)
 
@@ -214,8 +214,9 @@ def _barrier(Fs, c, G, m, z0, opts: IPMOptions, phase1: bool):
         z = jnp.where(new == RUNNING, z + alpha * d, z)
         if opts.debug:
             jax.debug.print("{p} it {i} t {t:.3e} f0 {f:.8e} lam {l:.3e} alpha {a:.3f} s {s:.3e} "
-                            "st {st}", p=int(phase1), i=it, t=t, f=fv, l=lam, a=alpha, s=z[-1],
-                            st=new)
+                            "st {st} imax {k} dmax {dm:.3e} zk {zk:.3e}", p=int(phase1), i=it, t=t,
+                            f=fv, l=lam, a=alpha, s=z[-1], st=new, k=jnp.argmax(jnp.abs(d)),
+                            dm=jnp.max(jnp.abs(alpha * d)), zk=z[jnp.argmax(jnp.abs(d))])
         return z, t, it + 1, new.astype(jnp.int32)
 
     def cond(state):
@@ -234,10 +235,12 @@ def _gershgorin(M):
     return jnp.min(2.0 * d - jnp.sum(jnp.abs(M), axis=-1), axis=-1)
 
 
-def _solve(groups, c, G, phat, m: int, opts: IPMOptions):
+def _solve(groups, c, G, phat, start, m: int, opts: IPMOptions):
     """Phase 1, then phase 2, for one member from its p̂ (P+1,).
 
-    Returns x (n,), status, Newton steps of both phases, f₀(x).
+    ``start`` (n,): a point to begin phase 2 from if it is strictly inside every block and the
+    box (NaN: none); phase 1 then ends at its first step.  Returns x (n,), status, Newton
+    steps of both phases, f₀(x).
     """
     Fs = [jnp.einsum("j,kjiab->kiab", phat, C) for C in groups]
     cm = phat @ c
@@ -251,8 +254,12 @@ def _solve(groups, c, G, phat, m: int, opts: IPMOptions):
                                                + F.shape[-2:])], 1) for F in Fs]
     s0 = 1.0 + jnp.maximum(0.0, -jnp.min(jnp.array([jnp.min(_gershgorin(F[:, 0])) for F in Fs])))
     e_s = jnp.zeros(n + 2).at[-1].set(1.0)
-    z1, st1, it1, _ = _barrier(Fa, e_s, None, m + 2 * n, jnp.append(jnp.zeros(n), s0),
-                               opts, True)
+    xs = jnp.where(jnp.isfinite(start), start, 0.0)
+    use = (jnp.all(jnp.isfinite(start)) & jnp.all(jnp.abs(xs) < opts.box)
+           & jnp.all(jnp.array([jnp.all(_pd(_chol(M))) for M in _blocks_at(Fs, xs)])))
+    z0 = jnp.where(use, jnp.append(xs, -1e-300), jnp.append(jnp.zeros(n), s0))
+    z1, st1, it1, _ = _barrier(Fa, e_s, None, m + 2 * n, z0, opts, True,
+                               jnp.where(use, opts.box, opts.box1))
     x, st2, it2, f0 = _barrier(Fs, cm, Gm, m + 2 * n, z1[:-1], opts, False)
     status = jnp.where(st1 == OPTIMAL, st2, st1)
     return x, jnp.where(finite, status, FAILED), it1 + jnp.where(st1 == OPTIMAL, it2, 0), f0
@@ -263,9 +270,15 @@ def _solve(groups, c, G, phat, m: int, opts: IPMOptions):
 
 
 @partial(jax.jit, static_argnames=("m", "opts"))
-def _solve_batch(groups, c, G, phat, m: int, opts: IPMOptions):
-    """:func:`_solve` vmapped over the rows of p̂ (B, P+1); float64 throughout."""
-    return jax.vmap(lambda p: _solve(groups, c, G, p, m, opts))(phat)
+def _solve_batch(groups, c, G, phat, start, m: int, opts: IPMOptions):
+    """:func:`_solve` vmapped over the rows of p̂ (B, P+1) and start (B, n); float64."""
+    return jax.vmap(lambda p, z: _solve(groups, c, G, p, z, m, opts))(phat, start)
+
+
+#: Rows per jitted call.  A stage-1 batch of 128 on this 2-core CPU never returned (every
+#: XLA thread parked on a futex after 12 s of CPU, > 5 min), while batches of 32 ran in
+#: 0.75 s (23.5 ms a point); larger batches are cut into chunks of this size.
+CHUNK = 32
 
 
 def _bucket(b: int) -> int:
@@ -293,14 +306,31 @@ class BatchedSDP:
             self._c = jnp.asarray(sdp.c)
             self._G = None if sdp.G is None else jnp.asarray(sdp.G)
 
-    def solve(self, phat: np.ndarray) -> Result:
-        """Solve for every row of ``phat`` (B, P+1); rows may hold NaN (that row FAILS)."""
+    def solve(self, phat: np.ndarray, start: np.ndarray | None = None) -> Result:
+        """Solve for every row of ``phat`` (B, P+1); rows may hold NaN (that row FAILS).
+
+        ``start`` (B, n), NaN rows for none: strictly feasible points to skip phase 1 from.
+        In chunks of at most :data:`CHUNK` rows, each padded to a power of two.
+        """
         phat = np.asarray(phat, float)
+        start = (np.full((len(phat), self.sdp.n), np.nan) if start is None
+                 else np.asarray(start, float))
+        parts = [self._solve_chunk(phat[k : k + CHUNK], start[k : k + CHUNK])
+                 for k in range(0, len(phat), CHUNK)]
+        if not parts:
+            n = self.sdp.n
+            return Result(np.zeros((0, n)), np.zeros(0, int), np.zeros(0, int), np.zeros(0))
+        return Result(*(np.concatenate(a) for a in zip(*((r.x, r.status, r.iterations, r.f0)
+                                                          for r in parts))))
+
+    def _solve_chunk(self, phat: np.ndarray, start: np.ndarray) -> Result:
         B = phat.shape[0]
-        pad = np.repeat(phat[:1], _bucket(B) - B, axis=0) if B else phat
+        k = _bucket(B) - B
         with jax.enable_x64(True):
             out = _solve_batch(self._groups, self._c, self._G,
-                               jnp.asarray(np.concatenate([phat, pad])), self.sdp.m, self.opts)
+                               jnp.asarray(np.concatenate([phat, np.repeat(phat[:1], k, 0)])),
+                               jnp.asarray(np.concatenate([start, np.repeat(start[:1], k, 0)])),
+                               self.sdp.m, self.opts)
             x, st, it, f0 = (np.asarray(a)[:B] for a in out)
         return Result(x, st, it, self.sdp.sign * f0)
 
@@ -344,7 +374,9 @@ class JaxBackend:
             self._compiled[key] = (problem, got)
         return self._compiled[key][1]
 
-    def solve(self, problem, assignments, attempt, read) -> list[Answer]:
+    def solve(self, problem, assignments, attempt, read, start=None) -> list[Answer]:
+        """One rung for all assignments; ``start`` (optional): per assignment, values of
+        ``read`` (or None) to begin phase 2 from where they are strictly feasible."""
         if attempt.solver != "JAX":
             return self._cvxpy.solve(problem, assignments, attempt, read)
         t0 = time.perf_counter()
@@ -357,7 +389,11 @@ class JaxBackend:
                 rows.append(S.sdp.phat(a))
             except (Unsupported, ValueError, TypeError):  # a member without usable values
                 rows.append(np.full(1 + sum(S.sdp.sizes), np.nan))
-        res = S.solve(np.array(rows).reshape(len(rows), -1))
+        x0 = np.full((len(rows), S.sdp.n), np.nan)
+        for j, vals in enumerate(start or []):
+            if vals is not None:
+                x0[j] = S.sdp.coordinates(dict(zip(read, vals)))
+        res = S.solve(np.array(rows).reshape(len(rows), -1), x0)
         dt = (time.perf_counter() - t0) / max(len(assignments), 1)  # the batch's share
         out = []
         for x, st, it in zip(res.x, res.status, res.iterations):

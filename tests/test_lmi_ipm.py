@@ -14,7 +14,7 @@ import pytest
 
 from jaxsusp.lmi import LMIEngine, LMIPoint, Status
 from jaxsusp.lmi_affine import Unsupported, extract
-from jaxsusp.lmi_ipm import INFEASIBLE, OPTIMAL, BatchedSDP
+from jaxsusp.lmi_ipm import INFEASIBLE, OPTIMAL
 from jaxsusp.verify import definiteness_margin, lmi19, lmi23, verify_gains, verify_gains_many
 
 PAPER = (0.516, 3.98e-5)
