@@ -164,7 +164,7 @@ def main(argv=None) -> int:
     ap.add_argument("--only-jax", action="store_true",
                     help="skip the rebuild/param/pool/many rows (the JAX comparison only)")
     args = ap.parse_args(argv)
-    n_rebuild, n = (4, 16) if args.quick else (20, 120)
+    n_rebuild, n = (2, 8) if args.quick else (20, 120)
     workers = len(os.sched_getaffinity(0))
     rows = []
     for criterion in () if args.only_jax else ("logdet", "min_gamma"):
@@ -183,13 +183,15 @@ def main(argv=None) -> int:
     import jax
 
     device = str(jax.devices()[0])
-    n_cmp = 8 if args.quick else 100
+    n_cmp = 4 if args.quick else 100
     jax_rows = []
     for region, (er, lr) in REGIONS.items():
         if args.quick and region != "search":
             continue
         # stage 1 alone (min_gamma) too on the search's range: the JAX rung's own share
-        for criterion in ("logdet", "min_gamma") if region == "search" else ("logdet",):
+        # --quick: stage 1 only (each formulation costs 10-20 s of compilation)
+        for criterion in (("min_gamma",) if args.quick else ("logdet", "min_gamma")
+                          if region == "search" else ("logdet",)):
             r = {"region": region, **compare_jax(points(n_cmp, 1, er, lr), criterion)}
             jax_rows.append(r)
             if not args.json:

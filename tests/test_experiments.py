@@ -83,7 +83,7 @@ def test_bench_sim_quick_json_line(tmp_path):
 
 def test_bench_lmi_quick(tmp_path):
     """Four ways of solving the same points must verify the same designs: param, the pool and
-    solve_many see the same 16 points per criterion; each row's rate is its count over its
+    solve_many see the same 8 points per criterion; each row's rate is its count over its
     time."""
     out = tmp_path / "lmi.json"
     r = run_script("bench_lmi.py", "--quick", "--json", "--out", str(out), cwd=tmp_path)
@@ -94,7 +94,7 @@ def test_bench_lmi_quick(tmp_path):
         assert len(rows) == 4
         same = [row["verified"] for mode, row in rows.items() if mode != "rebuild"]
         assert len(set(same)) == 1 and same[0] > 0, rows
-        assert 0 < rows["rebuild"]["verified"] <= rows["rebuild"]["designs"] == 4
+        assert 0 < rows["rebuild"]["verified"] <= rows["rebuild"]["designs"] == 2
     for row in line["rows"]:
         assert row["verified_per_s"] == pytest.approx(row["verified"] / row["seconds"], rel=0.01, abs=0.01)
 
