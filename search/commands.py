@@ -39,7 +39,8 @@ def _common(p) -> None:
     p.add_argument("--no-tyre-contact", action="store_true", help="drop the tyre-contact constraint")
     p.add_argument("--no-travel", action="store_true", help="drop the travel (rattle space) constraint")
     p.add_argument("--stiff", default="flag", choices=("flag", "implicit"),
-                   help="designs too stiff for the fixed-step path: flag (ranked last, default) | implicit")
+                   help="designs beyond 128 RK4 substeps per ms: flag (ranked last, default) | implicit "
+                   "(simulated on the ROS2 path, about 4x an ordinary design's cost)")
     p.add_argument("--executor", default="local", choices=("local", "dask"), help="local process pool | dask")
     p.add_argument("--scheduler", metavar="ADDR", help="dask scheduler address (with --executor dask)")
     p.add_argument("--workers", type=number_type("--workers", lo=1, integer=True), help="local worker processes")

@@ -59,7 +59,7 @@ class SearchConfig:
     objectives: str = "comfort"  #: comfort | mission
     envelope: Envelope = field(default_factory=Envelope)
     dt: float = 1e-3  #: metric sample interval [s]
-    stiff: str = "flag"  #: too-stiff designs: ``flag`` (ranked last) or ``implicit`` (slow)
+    stiff: str = "flag"  #: too-stiff designs: ``flag`` (ranked last) or ``implicit`` (ROS2 path)
     synth_options: dict = field(default_factory=dict)  #: keyword arguments of the synthesis
     time_limit: float = DEFAULT_TIME_LIMIT  #: per solve [s]
 
