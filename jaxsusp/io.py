@@ -85,6 +85,30 @@ def write_csv(path: str | Path, header: list[str], rows: list[list]) -> Path:
     return write_atomic(path, buf.getvalue())
 
 
+def read_checkpoint(run_dir: str | Path, name: str, version: int, **marks) -> dict:
+    """A run directory's JSON checkpoint ``name`` as a dict, or :class:`~jaxsusp.errors.InputError`
+    (one line, nothing touched) when the folder or the file is missing, the file cannot be
+    parsed, or its ``version`` (and any other ``marks``, e.g. ``kind="tune"``) is not this one's.
+    The callers check their own keys."""
+    from .errors import InputError
+
+    path = Path(run_dir) / name
+    if not Path(run_dir).is_dir():
+        raise InputError(f"--resume {run_dir}: no such directory")
+    if not path.is_file():
+        raise InputError(f"--resume {run_dir}: no {name} in it (nothing to resume)")
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
+        raise InputError(f"--resume {run_dir}: {name} cannot be read ({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict) or state.get("version") != version or any(
+            state.get(k) != v for k, v in marks.items()):
+        got = state.get("version") if isinstance(state, dict) else None
+        raise InputError(f"--resume {run_dir}: {name} has format version {got!r}, "
+                         f"this jaxsusp reads version {version}")
+    return state
+
+
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     """A matplotlib figure as PNG, atomically; the figure is closed."""
     import matplotlib.pyplot as plt

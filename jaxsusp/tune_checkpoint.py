@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .io import write_atomic
+from .io import read_checkpoint, write_atomic
 
 TUNE_CHECKPOINT = "tune_checkpoint.json"
 VERSION = 1
@@ -149,17 +149,7 @@ def load_tune_checkpoint(run_dir: str | Path) -> dict:
     and the folder untouched, when there is none, it is damaged or of an unknown version."""
     from .controllers import gains_array
 
-    path = Path(run_dir) / TUNE_CHECKPOINT
-    if not path.is_file():
-        raise InputError(f"--resume {run_dir}: no {TUNE_CHECKPOINT} in it (nothing to resume)")
-    try:
-        state = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
-        raise InputError(f"--resume {run_dir}: {TUNE_CHECKPOINT} cannot be read ({type(e).__name__}: {e})") from None
-    if not isinstance(state, dict) or state.get("version") != VERSION or state.get("kind") != "tune":
-        got = state.get("version") if isinstance(state, dict) else None
-        raise InputError(f"--resume {run_dir}: {TUNE_CHECKPOINT} has format version {got!r}, "
-                         f"this jaxsusp reads version {VERSION}")
+    state = read_checkpoint(run_dir, TUNE_CHECKPOINT, VERSION, kind="tune")
     missing = [k for k in _KEYS if k not in state]
     try:
         if missing:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxsusp.errors import InputError
-from jaxsusp.io import nan_to_none, write_atomic, write_csv, write_json  # noqa: F401 (re-exported)
+from jaxsusp.io import nan_to_none, read_checkpoint, write_atomic, write_csv, write_json  # noqa: F401 (re-exported)
 
 CHECKPOINT = "checkpoint.json"
 CHECKPOINT_VERSION = 2
@@ -50,19 +50,7 @@ def save_checkpoint(run_dir: str | Path, state: dict) -> Path:
 def load_checkpoint(run_dir: str | Path) -> dict:
     """The state saved by :func:`save_checkpoint`; :class:`InputError` (one line, the folder
     untouched) if there is none, it is corrupted, or its format version is unknown."""
-    path = Path(run_dir) / CHECKPOINT
-    if not Path(run_dir).is_dir():
-        raise InputError(f"--resume {run_dir}: no such directory")
-    if not path.is_file():
-        raise InputError(f"--resume {run_dir}: no {CHECKPOINT} in it (nothing to resume)")
-    try:
-        state = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
-        raise InputError(f"--resume {run_dir}: {CHECKPOINT} cannot be read ({type(e).__name__}: {e})") from None
-    if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
-        got = state.get("version") if isinstance(state, dict) else None
-        raise InputError(f"--resume {run_dir}: {CHECKPOINT} has format version {got!r}, "
-                         f"this jaxsusp reads version {CHECKPOINT_VERSION}")
+    state = read_checkpoint(run_dir, CHECKPOINT, CHECKPOINT_VERSION)
     missing = [k for k in _KEYS if k not in state]
     gen = state.get("generation")
     if missing or isinstance(gen, bool) or not isinstance(gen, int) or gen < 0 \
@@ -86,19 +74,7 @@ def save_grid_checkpoint(run_dir: str | Path, config: dict, records: list[dict])
 
 def load_grid_checkpoint(run_dir: str | Path) -> dict:
     """What :func:`save_grid_checkpoint` wrote; :class:`InputError` (one line) otherwise."""
-    path = Path(run_dir) / GRID_CHECKPOINT
-    if not Path(run_dir).is_dir():
-        raise InputError(f"--resume {run_dir}: no such directory")
-    if not path.is_file():
-        raise InputError(f"--resume {run_dir}: no {GRID_CHECKPOINT} in it (nothing to resume)")
-    try:
-        state = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
-        raise InputError(f"--resume {run_dir}: {GRID_CHECKPOINT} cannot be read ({type(e).__name__}: {e})") from None
-    if not isinstance(state, dict) or state.get("version") != GRID_CHECKPOINT_VERSION:
-        got = state.get("version") if isinstance(state, dict) else None
-        raise InputError(f"--resume {run_dir}: {GRID_CHECKPOINT} has format version {got!r}, "
-                         f"this jaxsusp reads version {GRID_CHECKPOINT_VERSION}")
+    state = read_checkpoint(run_dir, GRID_CHECKPOINT, GRID_CHECKPOINT_VERSION)
     if not isinstance(state.get("config"), dict) or not isinstance(state.get("records"), list):
         raise InputError(f"--resume {run_dir}: {GRID_CHECKPOINT} is incomplete or corrupted")
     _restore_gains(state["records"], run_dir, GRID_CHECKPOINT)
