@@ -45,7 +45,7 @@ def _common(p) -> None:
     p.add_argument("--scheduler", metavar="ADDR", help="dask scheduler address (with --executor dask)")
     p.add_argument("--workers", type=number_type("--workers", lo=1, integer=True), help="local worker processes")
     p.add_argument("--time-limit", type=number_type("--time-limit", positive=True, hi=86400), default=120.0,
-                   help="per solve [s]")
+                   help="per task [s]: one chunk of points (a failed chunk is re-solved point by point)")
     p.add_argument("--synth", action="append", metavar="NAME=VALUE",
                    help="option of the synthesis (repeatable): criterion, delta, solver, ellipsoid_in_region")
     p.add_argument("--json", action="store_true", help="print one JSON object")
