@@ -47,7 +47,8 @@ def _common(p) -> None:
     p.add_argument("--time-limit", type=number_type("--time-limit", positive=True, hi=86400), default=120.0,
                    help="per task [s]: one chunk of points (a failed chunk is re-solved point by point)")
     p.add_argument("--synth", action="append", metavar="NAME=VALUE",
-                   help="option of the synthesis (repeatable): criterion, delta, solver, ellipsoid_in_region")
+                   help="option of the synthesis (repeatable): criterion, delta, solver, ellipsoid_in_region, "
+                   "backend (cvxpy | jax)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
