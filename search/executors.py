@@ -30,6 +30,8 @@ from typing import Any, Callable, Sequence
 
 from jaxsusp.errors import InputError
 
+from .orphan_guard import GUARD_VARIABLE, die_with_parent
+
 #: Default per-task time limit [s].
 DEFAULT_TIME_LIMIT = 120.0
 #: Time allowed for a worker to start and import its modules (warm-up task) [s].
@@ -47,7 +49,9 @@ class TaskFailure:
 
 #: Modules the forkserver imports once, so that forked workers start fast.  Only libraries
 #: that do not start JAX's backend at import (jaxsusp does: its workers import it after the fork).
-PRELOAD = ("numpy", "scipy.linalg", "cvxpy", "clarabel", "scs", "jax", "equinox")
+#: ``search.orphan_guard`` first: in the forkserver it asks the kernel to kill the server when
+#: this process dies, so that a SIGKILLed run leaves no pool behind.
+PRELOAD = ("search.orphan_guard", "numpy", "scipy.linalg", "cvxpy", "clarabel", "scs", "jax", "equinox")
 
 
 def _forkserver():
@@ -100,7 +104,15 @@ class SolvePool:
 
     def _start(self) -> None:
         if self.kind == "local":
-            self._executor = ProcessPoolExecutor(self.workers, mp_context=_forkserver())
+            # The forkserver starts with the first worker (in the warm-up) and inherits this
+            # variable: search.orphan_guard, which it preloads, then ties it to this process.
+            os.environ[GUARD_VARIABLE] = "1"
+            try:
+                self._executor = ProcessPoolExecutor(self.workers, mp_context=_forkserver(),
+                                                     initializer=die_with_parent)
+                self._warmup()
+            finally:
+                os.environ.pop(GUARD_VARIABLE, None)
         else:
             from distributed import Client
 
@@ -110,7 +122,7 @@ class SolvePool:
                 raise InputError(f"cannot reach dask scheduler {self.scheduler}: {e}") from None
             self._executor = self._client.get_executor(pure=False)
             self.capacity = max(1, sum(self._client.nthreads().values()))
-        self._warmup()
+            self._warmup()
 
     def _warmup(self) -> None:
         futs = [self._executor.submit(_warm, self.warm_module) for _ in range(self.capacity)]
