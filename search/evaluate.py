@@ -321,11 +321,15 @@ def evaluate_points(points: np.ndarray, pool: SolvePool, setup: EvalSetup, synth
     if callable(getattr(synth, "many", None)):
         solved = _solve_in_chunks(points, pool, synth, opts, on_solved)
     else:
-        tasks = [(synth, e, r, {**opts, **({} if math.isnan(d) else {"delta": d})}) for e, r, d in points]
-        solved = pool.map(solve_task, tasks, on_done=on_solved)
+        solved = pool.map(solve_task, _point_tasks(synth, points, opts), on_done=on_solved)
     records = [_record_from_solve(pt, s) for pt, s in zip(points, solved)]
     simulate_records(records, setup)
     return records
+
+
+def _point_tasks(synth, points: np.ndarray, opts: dict) -> list[tuple]:
+    """One :func:`solve_task` per point (ε, ρ_p, δ); a NaN δ leaves the options' (or default)."""
+    return [(synth, e, r, {**opts, **({} if math.isnan(d) else {"delta": d})}) for e, r, d in points]
 
 
 def _solve_in_chunks(points: np.ndarray, pool: SolvePool, synth, opts: dict, on_solved=None) -> list:
@@ -350,8 +354,7 @@ def _solve_in_chunks(points: np.ndarray, pool: SolvePool, synth, opts: dict, on_
             if on_solved:
                 on_solved(int(i))
     if retry:
-        tasks = [(synth, pts[i, 0], pts[i, 1], {**opts, **({} if math.isnan(pts[i, 2]) else {"delta": pts[i, 2]})})
-                 for i in retry]
+        tasks = _point_tasks(synth, pts[retry], opts)
         for i, res in zip(retry, pool.map(solve_task, tasks, on_done=lambda k: on_solved and on_solved(retry[k]))):
             solved[i] = res
     return solved
