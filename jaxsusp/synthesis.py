@@ -310,7 +310,7 @@ class DesignProblem:
             s2s = dict(zip(todo, E.solve_many(
                 self._stage2(criterion, ell),
                 [LMIPoint(*pts[j], gamma_cap=(1.0 + deltas[j]) * s1s[j].gamma_solver)
-                 for j in todo], solver, check_hinf)))
+                 for j in todo], solver, check_hinf, start=[s1s[j] for j in todo])))
         return [self._result(pts[j][0], pts[j][1], s1s[j], s2s.get(j), criterion,
                              float(deltas[j]), ell) for j in range(len(pts))]
 
