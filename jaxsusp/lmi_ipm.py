@@ -56,6 +56,15 @@ class IPMOptions:
     #: stays near 1 while f₀ does not move), 0.25 took 283 steps, 1.0 201; raising t after a
     #: fixed number of steps instead left the iterates off the path (γ 30 instead of 11.55)
     center: float = 1.0
+    #: a point at the final t (gap bound met) is accepted once λ² < center_final.  Stage 2
+    #: (log det) on 32 points of the search's range: 4.0 took 54/60 Newton steps (median/max)
+    #: against 58/90 at 1.0, and moved log det Q̃ by at most 4.5e-8 (the slow steps were a
+    #: drift along a flat valley in Ỹ at the optimum's f₀)
+    center_final: float = 4.0
+    #: for a −log det G objective, t₀ is at most this.  From the stage-1 point (Q̃₀₀ near the
+    #: box) the B&V t₀ was 547, and centring crept along a ray with λ = 1.738 ≈ √3 for 300 steps
+    #: (f₀ down 0.004 a step); from t₀ ≤ 1 it first moves to the analytic centre: optimal in 54
+    t0_max_logdet: float = 1.0  #: λ² below which a point at the final t is accepted as optimal
     max_iter: int = 300  #: Newton steps per phase
     box1: float = 1e4  #: phase 1's box |x_i| < box1 (any interior point will do)
     #: phase 2's box |x_i| < box (scaled coordinates); Clarabel's stage-1 Q̃ reached 1.8e7 at
@@ -189,9 +198,15 @@ def _barrier(Fs, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
     a, b = _newton_step(bH, fg), _newton_step(bH, bg)
     t0 = jnp.clip(-(fg @ b) / jnp.minimum(fg @ a, -1e-300), 1e-6, 1e6)
     t0 = jnp.where(jnp.isfinite(t0), t0, 1.0)
-    # ... but no smaller than a start gap m/t₀ of t0_gap·(1 + |f₀|): at the analytic centre of a
-    # wide box phase 1 wandered for 30 steps, and phase 2 then started from γ² ≈ 8e5
-    t0 = jnp.maximum(t0, m / (opts.t0_gap * (1.0 + jnp.abs(fv))))
+    # ... but, for a linear f₀, no smaller than a start gap m/t₀ of t0_gap·(1 + |f₀|): at the
+    # analytic centre of a wide box phase 1 wandered for 30 steps, and phase 2 then started from
+    # γ² ≈ 8e5.  Not for −log det G: |f₀| says nothing of the distance to the optimum there (at
+    # (0.3, 1e-4) that rule forced t₀ = 450 at log det Q̃ 23.7, 12 below the box's optimum, and
+    # centring crept 0.02 a Newton step for 300 steps); there t₀ is capped instead (t0_max_logdet)
+    if G is None:
+        t0 = jnp.maximum(t0, m / (opts.t0_gap * (1.0 + jnp.abs(fv))))
+    else:
+        t0 = jnp.minimum(t0, opts.t0_max_logdet)
 
     def body(state):
         z, t, it, _ = state
@@ -199,12 +214,14 @@ def _barrier(Fs, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
         fv, fg, fH = fpart[:3]
         d = _newton_step(t * fH + bH, t * fg + bg)
         gap = m / t
-        centred = -(t * fg + bg) @ d < opts.center
+        dec2 = -(t * fg + bg) @ d
+        centred = dec2 < opts.center
         if phase1:
             new = jnp.where(z[-1] < 0.0, OPTIMAL,
                             jnp.where(centred & (z[-1] - 2.0 * gap > 0.0), INFEASIBLE, RUNNING))
         else:
-            new = jnp.where(centred & (gap <= opts.tol * (1.0 + jnp.abs(fv))), OPTIMAL, RUNNING)
+            new = jnp.where((dec2 < opts.center_final) & (gap <= opts.tol * (1.0 + jnp.abs(fv))),
+                            OPTIMAL, RUNNING)
         t = jnp.where(centred & (new == RUNNING), t * opts.mu, t)
         gr = t * fg + bg
         d = _newton_step(t * fH + bH, gr)
