@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from jaxsusp.envelope import Envelope, envelope_margins  # noqa: F401 (the search's envelope test)
 from jaxsusp.metrics import FLAG_TYRE_LIFT, flag_reason
-from jaxsusp.params import static_tyre_load
 
 from .executors import SolvePool, TaskFailure
 
@@ -65,23 +65,6 @@ def set_metrics(m, j: int) -> dict:
 
 #: Value given to unranked records without finite metrics (pymoo needs finite numbers).
 PENALTY = 1e6
-
-
-@dataclass(frozen=True)
-class Envelope:
-    """Hard constraints, each required on EVERY scenario of the set (None: not imposed)."""
-
-    max_saturation: float | None = 0.01  #: share of time with |u| > u_lim
-    min_cert_validity: float | None = 0.99  #: share of time with |F_a| ≤ 800 N and |u| ≤ u_lim/ε
-    tyre_contact: bool = True  #: peak k_t·|x2| ≤ static load (a lift-off is also invalid physics)
-    travel: bool = True  #: max |z_s − z_u| ≤ the plant's rattle space
-    max_force: float | None = None  #: max |F_a| [N]
-
-    def names(self) -> list[str]:
-        return [n for n, on in (("saturation", self.max_saturation is not None),
-                                ("certificate validity", self.min_cert_validity is not None),
-                                ("tyre contact", self.tyre_contact), ("travel", self.travel),
-                                ("force", self.max_force is not None)) if on]
 
 
 @dataclass(frozen=True)
@@ -227,26 +210,6 @@ def _record_from_solve(point, solved) -> dict:
     else:
         rec.update(status=OK, K=np.asarray(K, dtype=float))
     return rec
-
-
-def envelope_margins(m, sset, env: Envelope) -> np.ndarray:
-    """g ≤ 0 where met: one row per constraint of ``env.names()``, of shape (C, S, N) for
-    metrics ``m`` of shape (S, N) on scenario set ``sset`` (the one envelope test)."""
-    plants = [sc.params() for sc in sset]
-    static = np.array([float(static_tyre_load(p)) for p in plants])[:, None]
-    rattle = np.array([float(p.rattle) for p in plants])[:, None]
-    rows = []
-    if env.max_saturation is not None:
-        rows.append(np.asarray(m.saturation_fraction) - env.max_saturation)
-    if env.min_cert_validity is not None:
-        rows.append(np.asarray(m.cert_violation) - (1.0 - env.min_cert_validity))
-    if env.tyre_contact:
-        rows.append(np.asarray(m.peak_tyre_load) / static - 1.0)
-    if env.travel:
-        rows.append(np.asarray(m.max_deflection) / rattle - 1.0)
-    if env.max_force is not None:
-        rows.append((np.asarray(m.max_force) - env.max_force) / env.max_force)
-    return np.array(rows, dtype=float).reshape(len(rows), *np.shape(m.valid))
 
 
 def _worst(g: np.ndarray, names: list[str]) -> tuple[np.ndarray, list[str]]:
