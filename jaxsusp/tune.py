@@ -9,7 +9,11 @@ stays a descent direction).  A step is kept only if
 
 * the projection's certificate passes the independent verification,
 * the gains pass :func:`jaxsusp.synthesis.certify` within the budget,
-* :func:`jaxsusp.stepsize.substeps_for` can integrate them, and
+* :func:`jaxsusp.stepsize.substeps_for` can integrate them,
+* the operating envelope (:mod:`jaxsusp.envelope`, :attr:`TuneConfig.envelope`), simulated
+  exactly, breaks no constraint on a training scenario where the current point meets it and
+  worsens none that it fails (the loss's penalties are smooth stand-ins: they steer, this
+  decides), and
 * the training loss did not rise (else it is retracted and the same direction retried at
   half length: without this, projected Adam drifted up the loss along the boundary of the set
   in late steps).
@@ -29,6 +33,7 @@ import numpy as np
 import optax
 
 from .config import require_x64
+from .envelope import Envelope, envelope_margins
 from .errors import InputError
 from .metrics import DEFAULT_DT
 from .params import PlantParams, plant_params, stack_params
@@ -69,6 +74,11 @@ class TuneConfig:
     clip: float = 1.0  #: global-norm gradient clipping
     max_halvings: int = 3
     min_trust: float = 1e-3  #: stop once retractions shrank the step below this fraction
+    #: hard constraints on every kept step (None: the penalties alone).  From the search's best
+    #: on ``train``, 40 steps with the penalties alone took W_k 0.545 -> 0.466 but lifted the
+    #: light car's tyre and saturated 1.9 % of the time on iso-C:5@12; with the envelope held,
+    #: 0.545 -> 0.522 and every training scenario still inside it.
+    envelope: Envelope | None = field(default_factory=Envelope)
 
     def scenario_set(self, p: PlantParams | None = None) -> ScenarioSet:
         if isinstance(self.scenarios, ScenarioSet):
@@ -101,6 +111,7 @@ class TuneResult:
     accepted: int = 0  #: steps certified and kept
     rejected: int = 0  #: steps that found no certified point (after halvings)
     retracted: int = 0  #: certified steps undone because the loss rose
+    envelope_refused: int = 0  #: certified candidates refused because they broke the envelope
     steps_run: int = 0  #: steps taken (fewer than asked when converged)
     best_loss: float = float("nan")
     start_loss: float = float("nan")
@@ -133,6 +144,25 @@ def _accept(K, p, eps, rho, gamma_budget, dt, plants=None):
     ok = bool(r.feasible) and (gamma_budget is None
                                or r.gamma <= gamma_budget * (1 + GAMMA_MARGIN) * (1 + 1e-9))
     return ok, r, sub
+
+
+class EnvelopeGuard:
+    """The envelope's margins g (C, S) of gains K (2, 6) on the training set, simulated
+    exactly (the search's own test), and the rule a step must keep."""
+
+    def __init__(self, sset: ScenarioSet, eps: float, dt: float, envelope: Envelope):
+        self.sset, self.eps, self.dt, self.envelope = sset, float(eps), float(dt), envelope
+
+    def margins(self, K: np.ndarray) -> np.ndarray:
+        from .scenarios import simulate_scenarios
+
+        m = simulate_scenarios(self.sset, np.asarray(K, float)[None], eps=self.eps, dt=self.dt)
+        return envelope_margins(m, self.sset, self.envelope)[:, :, 0]
+
+    @staticmethod
+    def keeps(g_new: np.ndarray, g_cur: np.ndarray) -> bool:
+        """No met constraint broken, no broken one worse (NaN: a run without metrics fails)."""
+        return bool(np.all(g_new <= np.fmax(g_cur, 0.0)))
 
 
 def _metric(state) -> dict:
@@ -210,10 +240,12 @@ def _start(K0, p, cfg, eps, rho, project, res, plants):
     return Point(X, K, gamma, sub), coords, project
 
 
-def _try_step(s: _Search, opt, g, project, coords, p, cfg, eps, rho, plants):
-    """Adam's step from the current point, projected and accepted, halving on failure."""
+def _try_step(s: _Search, opt, g, project, coords, p, cfg, eps, rho, plants, guard, res):
+    """Adam's step from the current point, projected and accepted, halving on failure;
+    ``guard`` (an :class:`EnvelopeGuard` or None) refuses candidates that break the envelope."""
     updates, new_state = opt.update(g, s.state, s.cur.X)
     scale = s.trust
+    g_cur = None if guard is None else guard.margins(s.cur.K)
     for h in range(cfg.max_halvings + 1):
         Xt = jax.tree_util.tree_map(lambda x, u: x + scale * u, s.cur.X, updates)
         cert = project(Xt, coords, eps, rho, cfg.gamma_budget, _metric(new_state))
@@ -221,6 +253,9 @@ def _try_step(s: _Search, opt, g, project, coords, p, cfg, eps, rho, plants):
             Xn = coords.normalise(cert[0], cert[1])
             Kn = np.asarray(coords.gains(Xn))
             ok, gn, sn = accept(Kn, p, eps, rho, cfg.gamma_budget, cfg.dt, plants)
+            if ok and guard is not None and not guard.keeps(guard.margins(Kn), g_cur):
+                ok = False
+                res.envelope_refused += 1
             if ok:
                 s.cur, s.state = Point(Xn, Kn, gn, sn), new_state
                 return True, h
@@ -261,6 +296,7 @@ def tune(K0, cfg: TuneConfig, p: PlantParams | None = None, on_step=None,
         first, coords, s = restore_loop(resume, opt, res, cfg.steps)
         project = default_projection(p, coords) if project is None else project
     obj = Objective(sset, coords, eps, cfg.weights, cfg.objective, cfg.dt)
+    guard = None if cfg.envelope is None else EnvelopeGuard(sset, eps, cfg.dt, cfg.envelope)
     if on_start is not None:
         on_start(first)
     g_times, s_times = [], []
@@ -287,7 +323,8 @@ def tune(K0, cfg: TuneConfig, p: PlantParams | None = None, on_step=None,
             res.start_loss = loss
         done = k == cfg.steps or s.trust < cfg.min_trust  # converged: steps no longer help
         if not done:
-            s.moved, halvings = _try_step(s, opt, g, project, coords, p, cfg, eps, rho, obj_plants)
+            s.moved, halvings = _try_step(s, opt, g, project, coords, p, cfg, eps, rho, obj_plants,
+                                          guard, res)
             info.update(certified=s.moved, halvings=halvings)
             res.rejected += not s.moved
         res.history.append(info)

@@ -78,7 +78,8 @@ def loop_state(next_step: int, s, res, coords) -> dict:
     pt, loss, ride, g, st = s.last
     return {"step": int(next_step), "coords": {"s": np.asarray(coords.s).tolist(), "c_y": float(coords.c_y)},
             "gamma0": res.gamma0, "start_loss": float(res.start_loss), "rejected": int(res.rejected),
-            "retracted": int(res.retracted), "history": res.history, "trust": float(s.trust),
+            "retracted": int(res.retracted), "envelope_refused": int(res.envelope_refused),
+            "history": res.history, "trust": float(s.trust),
             "moved": bool(s.moved), "cur": _point_data(s.cur), "opt_state": tree_data(s.state),
             "last": {"point": _point_data(pt), "loss": float(loss), "ride": list(ride), "grad": tree_data(g),
                      "opt_state": tree_data(st)}}
@@ -104,6 +105,7 @@ def restore_loop(state: dict, opt, res, steps: int):
         res.gamma0 = None if state["gamma0"] is None else float(state["gamma0"])
         res.start_loss, res.rejected, res.retracted = float(state["start_loss"]), int(state["rejected"]), \
             int(state["retracted"])
+        res.envelope_refused = int(state.get("envelope_refused", 0))
         if not isinstance(state["history"], list) or len(state["history"]) != k:
             raise ValueError("history does not match the step")
         res.history = list(state["history"])
@@ -117,7 +119,8 @@ def config_data(cfg, train) -> dict:
     from dataclasses import asdict
 
     d = {f.name: getattr(cfg, f.name) for f in fields(cfg)}
-    d.update(scenarios=train.as_dict(), weights=asdict(cfg.weights))
+    d.update(scenarios=train.as_dict(), weights=asdict(cfg.weights),
+             envelope=None if cfg.envelope is None else asdict(cfg.envelope))
     return d
 
 
@@ -131,10 +134,13 @@ def scenario_set_from_data(d: dict):
 
 def config_from_data(d: dict):
     """Inverse of :func:`config_data`."""
+    from .envelope import Envelope
     from .tune import TuneConfig
     from .tune_loss import Weights
 
-    return TuneConfig(**{**d, "scenarios": scenario_set_from_data(d["scenarios"]), "weights": Weights(**d["weights"])})
+    env = d.get("envelope")  # absent: a checkpoint written before the tuner held the envelope
+    return TuneConfig(**{**d, "scenarios": scenario_set_from_data(d["scenarios"]), "weights": Weights(**d["weights"]),
+                         "envelope": None if env is None else Envelope(**env)})
 
 
 def save_tune_checkpoint(run_dir: str | Path, payload: dict) -> Path:

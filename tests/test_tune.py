@@ -233,3 +233,25 @@ def test_nan_safe_gradient_at_zero_motion():
     (loss, _), g = obj.value_and_grad(coords.normalise(r0.Q, r0.Y), 3)
     assert float(loss) == pytest.approx(1e-9)
     assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(g))
+
+
+def test_the_envelope_is_held_on_every_kept_step():
+    """Tuning for ride on road (25) raises paper24's peak force (409 N → 655 N in one step
+    here).  With a force limit 30 % above the start in the envelope, the loop must refuse the
+    candidates that pass it and keep only points within it — checked by simulating every kept
+    point again with the package's single-run simulator."""
+    from jaxsusp.envelope import Envelope
+    from jaxsusp.simulate import simulate
+
+    p, K0 = plant_params(), load_gains("paper24")
+
+    def peak_force(K):
+        return float(simulate(p, FuzzyPDC(np.asarray(K), EPS), paper_road(), 0.3)[0].max_force)
+
+    cap = 1.3 * peak_force(K0)
+    common = dict(steps=3, lr=0.1, roads="paper", duration=0.3, objective="rms")
+    free = tune(K0, TuneConfig(EPS, RHO, envelope=None, **common))
+    assert max(peak_force(h["K"]) for h in free.history) > cap  # the limit would bind
+    held = tune(K0, TuneConfig(EPS, RHO, envelope=Envelope(None, None, False, False, max_force=cap), **common))
+    assert held.envelope_refused > 0
+    assert all(peak_force(h["K"]) <= cap for h in held.history)

@@ -3,7 +3,9 @@
 
 ``--json`` prints one object: K1, K2, certified, gamma (from :func:`jaxsusp.synthesis.certify`
 on the final gains — tune's final check, not the loop's bookkeeping), ``before`` and ``after``
-metrics on road (25), and the train/validation table.  DIR (default ``results/tune/run``) gets
+metrics on road (25), and the train/validation table with the operating envelope's verdict per
+scenario and per set (``envelope_met``).  Steps are kept only inside the envelope unless
+``--no-envelope`` (:attr:`jaxsusp.tune.TuneConfig.envelope`).  DIR (default ``results/tune/run``) gets
 ``gains.json`` (only when the final gains are certified), ``loss.png``, ``validation.csv``,
 ``validation.md`` and ``history.csv``.  A start that does not certify is a result (exit 0,
 ``"certified": false``); bad input exits 2 before any work.
@@ -59,6 +61,9 @@ def register(subparsers) -> None:
                           ("w-defl", w.defl, "travel beyond the rattle space"),
                           ("w-tyre", w.tyre, "tyre load beyond the static load")):
         ps.add_argument(f"--{name}", type=number_type(f"--{name}", lo=0.0), default=v, help=f"weight on {what}")
+    ps.add_argument("--no-envelope", action="store_true",
+                    help="let steps break the operating envelope (saturation <= 1 %%, certificate validity "
+                         ">= 99 %%, tyre contact, travel) on a training scenario: the penalties alone then guard it")
     ps.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory ({DEFAULT_OUT})")
     ps.add_argument("--resume", metavar="DIR", help="continue the unfinished run in DIR as it was configured")
     ps.add_argument("--overwrite", action="store_true", help="start afresh in a DIR that holds an unfinished run")
@@ -70,36 +75,50 @@ def register(subparsers) -> None:
 
 
 def scenario_rows(K_before, K_after, eps, sets) -> list[dict]:
-    """Rows {set, scenario, <metric>_before, <metric>_after} on each named scenario set."""
+    """Rows {set, scenario, <metric>_before, <metric>_after, fails_before, fails_after} on each
+    named scenario set; ``fails_*`` names the operating envelope's constraints that fail there
+    (the search's test, :mod:`jaxsusp.envelope`), "" where all hold."""
     import numpy as np
 
+    from ..envelope import Envelope, envelope_margins
     from ..scenarios import simulate_scenarios
 
-    K = np.stack([K_before, K_after])
+    K, env = np.stack([K_before, K_after]), Envelope()
     rows = []
     for sset in sets:
         m = simulate_scenarios(sset, K, eps=eps)
+        g = envelope_margins(m, sset, env)  # (C, S, 2)
         for i, name in enumerate(sset.names):
             row = {"set": sset.name, "scenario": name}
             for metric in METRICS:
                 v = np.asarray(getattr(m, metric))[i]
                 row[f"{metric}_before"] = bool(v[0]) if metric == "valid" else float(v[0])
                 row[f"{metric}_after"] = bool(v[1]) if metric == "valid" else float(v[1])
+            for j, when in enumerate(("before", "after")):
+                row[f"fails_{when}"] = "; ".join(n for n, v in zip(env.names(), g[:, i, j]) if not v <= 0)
             rows.append(row)
     return rows
+
+
+def envelope_met(rows: list[dict], when: str = "after") -> dict:
+    """{set: whether the envelope holds on every scenario of it} from :func:`scenario_rows`."""
+    out: dict = {}
+    for r in rows:
+        out[r["set"]] = out.get(r["set"], True) and not r[f"fails_{when}"]
+    return out
 
 
 def markdown(rows: list[dict]) -> str:
     """The before/after table as Markdown (W_k RMS change in percent)."""
     head = ["set", "scenario", "W_k before", "W_k after", "change", "max |u| after [V]",
-            "sat after", "cert. viol. after", "max |F_a| after [N]", "valid after"]
+            "sat after", "cert. viol. after", "max |F_a| after [N]", "valid after", "envelope fails after"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         b, a = r["wk_rms_accel_before"], r["wk_rms_accel_after"]
         ch = f"{100 * (a / b - 1):+.1f} %" if b and a == a else "n/a"
         cells = [r["set"], r["scenario"], f"{b:.4g}", f"{a:.4g}", ch, f"{r['max_voltage_after']:.3g}",
                  f"{r['saturation_fraction_after']:.3g}", f"{r['cert_violation_after']:.3g}",
-                 f"{r['max_force_after']:.4g}", str(r["valid_after"])]
+                 f"{r['max_force_after']:.4g}", str(r["valid_after"]), r["fails_after"] or "-"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -132,6 +151,7 @@ def run(args) -> int:
     from dataclasses import replace
 
     from ..controllers import load_gains
+    from ..envelope import Envelope
     from ..errors import InputError
     from ..io import prepare_out_dir, refuse_on_resume, run_lock
     from ..scenarios import load_scenarios
@@ -157,7 +177,8 @@ def run(args) -> int:
     K0 = load_gains(args.start)
     cfg = TuneConfig(eps, rho, steps=args.steps, lr=args.lr, gamma_budget=args.gamma_budget,
                      scenarios=args.scenarios, roads=args.roads, duration=args.duration, objective=args.objective,
-                     weights=Weights(args.w_sat, args.w_cert, args.w_defl, args.w_tyre))
+                     weights=Weights(args.w_sat, args.w_cert, args.w_defl, args.w_tyre),
+                     envelope=None if args.no_envelope else Envelope())
     cfg = replace(cfg, scenarios=cfg.scenario_set())  # TuneConfig alone decides --scenarios or --roads
     valid = None if args.no_validate else load_scenarios(args.validation)
     out = prepare_out_dir(args.out)
@@ -212,6 +233,7 @@ def _tune_in(out: Path, cfg, K0, start: str, valid, args, ck: dict | None) -> in
               "eps": eps, "rho": rho, "gamma_budget": cfg.gamma_budget, "gamma_start": res.gamma0,
               "objective": cfg.objective, "scenarios": train.name, "steps": cfg.steps,
               "accepted": res.accepted, "rejected": res.rejected, "retracted": res.retracted,
+              "envelope_held": cfg.envelope is not None, "envelope_refused": res.envelope_refused,
               "steps_run": res.steps_run, "start_loss": res.start_loss, "best_loss": res.best_loss,
               "grad_time_s": res.grad_time, "step_time_s": res.step_time, "reason": res.reason,
               "train_scenarios": res.road_labels, "out": str(out)}
@@ -231,7 +253,9 @@ def _tune_in(out: Path, cfg, K0, start: str, valid, args, ck: dict | None) -> in
     result["after"] = {k: m.to_dict(1)[k] for k in METRICS} if K_after is not None else None
     rows = [] if valid is None else scenario_rows(K0, K_out, eps, [train, valid])
     result["validation"] = None  # the key is always there: null with --no-validate
+    result["envelope_met"] = None  # {set: bool} for the final gains, with the validation table
     if rows:
+        result["envelope_met"] = envelope_met(rows, "after" if K_after is not None else "before")
         header = list(rows[0])
         write_csv(out / "validation.csv", header, [[r[k] for k in header] for r in rows])
         write_atomic(out / "validation.md", markdown(rows))
@@ -247,12 +271,15 @@ def _tune_in(out: Path, cfg, K0, start: str, valid, args, ck: dict | None) -> in
              + (f", gamma = {result['gamma']:.4g} (start {res.gamma0:.4g})" if result["certified"]
                 else f" ({result['reason']})"),
              f"  {res.steps_run} of {cfg.steps} steps: {res.accepted} kept, {res.rejected} without a "
-             f"certified point, {res.retracted} retracted; {res.step_time:.2f} s/step; "
+             f"certified point, {res.retracted} retracted, {res.envelope_refused} candidates refused by the "
+             f"envelope{'' if cfg.envelope is not None else ' (not held: --no-envelope)'}; {res.step_time:.2f} s/step; "
              f"loss {res.start_loss:.4g} -> {res.best_loss:.4g}"]
     if K_after is not None:
         lines += [f"  K{i + 1} = {row}" for i, row in enumerate(format_gains(K_after))]
     if rows:
-        lines += ["", markdown(rows)]
+        met = result["envelope_met"]
+        lines += ["  operating envelope on every scenario: "
+                  + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in met.items()), "", markdown(rows)]
     lines.append(f"  files in {out}")
     (out / TUNE_CHECKPOINT).unlink()  # every result is written: the run is finished
     emit(nan_to_none(result), args.json, text="\n".join(lines))
