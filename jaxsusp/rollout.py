@@ -8,22 +8,84 @@ accumulator for simulation, a loss for tuning.  The integrator is data
 or a diffrax adaptive solver.  Pure and
 vmap-friendly: batching (over gains, roads, plants) is added from outside with ``jax.vmap``,
 and the host-side scheduler (:mod:`jaxsusp.simulate`) groups, pads, chunks and shards.
+
+The road is the same for every gain set of a batch, so a batch may be given it tabulated
+(:func:`road_table`): the road velocity at every node of the fixed-step schedule and the
+road at every sample, computed once, outside the loop over gain sets and across calls.
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
+import equinox as eqx
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from .controllers import Controller
 from .dynamics import Sample, nonlinear_rows, observe, plant_matrices, vector_field
 from .metrics import FLAG_STEP_FAILURE, Observer
 from .params import PlantParams
-from .roads import Phasors, Road, half_step_rotation, road_input, velocity_from_phasors
+from .roads import Phasors, Road, bump_velocity, half_step_rotation, road_input, velocity_from_phasors
 from .solvers import RK4, Adaptive, LowRankJacobian, Rosenbrock, diffrax_solver, rk4_step, ros2_step
+
+
+class RoadTable(eqx.Module):
+    """A road sampled on one fixed-step schedule: n sample intervals of ``dt``, ``substeps``
+    steps of h = dt / substeps each.
+
+    Why: on the search's scenario sets (200-component ISO roads) the road's phasors cost
+    5–10× the closed loop of a small batch (measured, 6 paired scenarios, 2 gain sets, 5 s:
+    1.16 s per call against 0.11 s on a 3-component road); the table is the same for every
+    gain set and every generation, so it is computed once.  Its values are the phasor path's
+    to rounding (rotations accumulate none here: each node is computed from t_k directly).
+    """
+
+    #: w [m/s] at t_k + i·h/2, i = 0…2·substeps, per interval k ``(n, W)``; W ≥ 2·substeps + 1
+    #: (columns beyond are unused padding, so that tables of several step counts share a shape).
+    w: Float[Array, "n W"]
+    zr: Float[Array, " n"]  #: z_r [m] at the sample times t_{k+1}
+    w_sample: Float[Array, " n"]  #: w [m/s] at the sample times t_{k+1} (exact, as road_input)
+
+
+#: A road without sinusoids or bump: observe() on it gives the road-free outputs.
+_NO_ROAD = Road(np.zeros(0), np.zeros(0), np.zeros(0))  # numpy: importing starts no JAX backend
+
+
+def road_table(road: Road, n_steps: int, dt: float, substeps, width: int | None = None) -> RoadTable:
+    """:class:`RoadTable` of ``road`` for ``n_steps`` intervals of ``dt`` [s], ``substeps``
+    steps each; ``width`` ≥ 2·substeps + 1 columns (default: exactly that; with a given width
+    ``substeps`` may be traced, so that one compiled table builder serves every count).
+
+    The sinusoids' velocity at node i of interval k is Σ_m A_m cos(θ_m(t_k) + i·π f_m h)
+    with A_m = 2π f_m a_m: the angle-sum formula makes the whole table two matrix products,
+    ``(n, M) @ (M, 2s)`` (measured: the phasor rotation over 6 × 5000 intervals, 200
+    sinusoids, 12 substeps took 3.6 s; these products take a few tens of ms).  The bump's
+    part is added at the phasor path's node times t_k + j·h (+ h/2).
+    """
+    width = 2 * substeps + 1 if width is None else int(width)
+    if isinstance(substeps, int) and width < 2 * substeps + 1:
+        raise ValueError(f"width {width} < 2·substeps + 1 = {2 * substeps + 1}")
+    h = dt / substeps
+    k = jnp.arange(n_steps)
+    t0 = k * dt
+    theta = 2.0 * jnp.pi * road.freq * t0[:, None] + road.phase  # (n, M)
+    i = jnp.arange(1, width)
+    alpha = jnp.pi * road.freq * h * i[:, None]  # (W - 1, M): node i is i half steps on
+    amp = road.amp * 2.0 * jnp.pi * road.freq
+    nodes = jnp.cos(theta) @ (amp * jnp.cos(alpha)).T - jnp.sin(theta) @ (amp * jnp.sin(alpha)).T
+    j = (i - 1) // 2  # the substep of node i; odd i: its middle, even i: its end
+    t = t0[:, None] + j * h + jnp.where(i % 2 == 1, 0.5 * h, h)
+    nodes = jnp.where(i <= 2 * substeps, nodes + bump_velocity(road, t), 0.0)  # padding: 0
+    # Column 0 is the previous interval's end, carried as the phasor path carries it.
+    end = jax.lax.dynamic_index_in_dim(nodes, 2 * substeps - 1, axis=1, keepdims=False)
+    first = jnp.concatenate([road_input(road, 0.0)[1][None], end[:-1]])
+    w = jnp.concatenate([first[:, None], nodes], axis=1)
+    zr, ws = jax.vmap(lambda t: road_input(road, t))(t0 + dt)  # at the scan's t0 + dt
+    return RoadTable(w, zr, ws)
 
 
 class Trajectory(NamedTuple):
@@ -34,7 +96,7 @@ class Trajectory(NamedTuple):
     sample: Sample
 
 
-def rollout(plant: PlantParams, controller: Controller, road: Road, solver: RK4 | Rosenbrock | Adaptive,
+def rollout(plant: PlantParams, controller: Controller, road: Road | RoadTable, solver: RK4 | Rosenbrock | Adaptive,
             observer: Observer, n_steps: int, dt: float, record: bool = False,
             checkpoint_block: int | None = None):
     """(observer result, :class:`Trajectory` or None) of one run from x(0) = 0.
@@ -43,15 +105,20 @@ def rollout(plant: PlantParams, controller: Controller, road: Road, solver: RK4 
     ``checkpoint_block`` (fixed-step solvers only, must divide ``n_steps``): integrate in
     ``jax.checkpoint``-ed blocks of that many samples, so that reverse-mode memory grows like
     n/block + block instead of n (tuning uses ~sqrt(n)).  No stability check is made here:
-    the caller chooses the solver (:func:`jaxsusp.stepsize.substeps_for`).
+    the caller chooses the solver (:func:`jaxsusp.stepsize.substeps_for`).  ``road`` may be a
+    :class:`RoadTable` of this schedule (fixed-step solvers, the table's substeps = the solver's).
     """
     m = plant_matrices(plant)
 
     def field(x, w):
         return vector_field(m, controller, x, w)
 
-    def sample(x, t):
-        return observe(m, controller, road, x, t)
+    def sample(x, t, at=None):
+        if at is None:
+            return observe(m, controller, road, x, t)
+        zr, w = at  # tabulated: the road-free outputs, then the road's terms added as observe adds them
+        s = observe(m, controller, _NO_ROAD, x, t)
+        return s._replace(zs=s.zs + zr, road_velocity=w)
 
     if isinstance(solver, (RK4, Rosenbrock)):
         rows = nonlinear_rows(controller)
@@ -61,6 +128,8 @@ def rollout(plant: PlantParams, controller: Controller, road: Road, solver: RK4 
                                    checkpoint_block, jac)
         result = observer.finalize(acc, n_steps)
         xs, samples = ys if record else (None, None)
+    elif isinstance(road, RoadTable):
+        raise TypeError("a RoadTable serves the fixed-step solvers only; give the adaptive one the Road")
     elif isinstance(solver, Adaptive):
         if checkpoint_block is not None:
             raise ValueError("checkpoint_block applies to the fixed-step solvers only")
@@ -78,47 +147,61 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
     """Scan over sample intervals, ``solver.substeps`` fixed steps each (RK4 or ROS2).  The
     road velocity at a step's end is carried into the next step (it is the next step's start),
     and within an interval the sinusoids' phasors are rotated by half steps
-    (:class:`jaxsusp.roads.Phasors`)."""
+    (:class:`jaxsusp.roads.Phasors`); a :class:`RoadTable` gives those same values read off."""
     substeps = solver.substeps
     static = isinstance(substeps, int)
     h = dt / substeps
     unroll = {"unroll": min(substeps, 8)} if static else {}
-    rot = half_step_rotation(road, h)
     rk4 = isinstance(solver, RK4)
+    table = isinstance(road, RoadTable)
+    rot = None if table else half_step_rotation(road, h)
 
-    def interval(carry, _):
+    def step(x, w, wm, w1):
+        return rk4_step(field, x, h, w, wm, w1) if rk4 else ros2_step(field, x, h, w, w1, jac)
+
+    def interval(carry, row):
         k, x, w, acc = carry
         t0 = k * dt
+        if table:
+            nodes, zr, w_sample = row
 
-        def body(j, state):
-            x, w, z = state
-            t = t0 + j * h
-            zm = z.rotate(rot)
-            z1 = zm.rotate(rot)
-            w1 = velocity_from_phasors(road, z1, t + h)
-            if not rk4:
-                return ros2_step(field, x, h, w, w1, jac), w1, z1
-            wm = velocity_from_phasors(road, zm, t + 0.5 * h)
-            return rk4_step(field, x, h, w, wm, w1), w1, z1
+            def body(j, x):
+                return step(x, nodes[2 * j], nodes[2 * j + 1], nodes[2 * j + 2])
 
-        x, w, _ = jax.lax.fori_loop(0, substeps, body, (x, w, Phasors.at(road, t0)), **unroll)
-        s = sample(x, t0 + dt)
+            x = jax.lax.fori_loop(0, substeps, body, x, **unroll)
+            s = sample(x, t0 + dt, (zr, w_sample))
+        else:
+            def body(j, state):
+                x, w, z = state
+                t = t0 + j * h
+                zm = z.rotate(rot)
+                z1 = zm.rotate(rot)
+                w1 = velocity_from_phasors(road, z1, t + h)
+                wm = velocity_from_phasors(road, zm, t + 0.5 * h) if rk4 else None
+                return step(x, w, wm, w1), w1, z1
+
+            x, w, _ = jax.lax.fori_loop(0, substeps, body, (x, w, Phasors.at(road, t0)), **unroll)
+            s = sample(x, t0 + dt)
         return (k + 1, x, w, observer.update(acc, s)), ((x, s) if record else None)
 
     # The sample index rides in the carry (no length-n array of indices: a long horizon
     # costs time, not memory).
-    carry = (jnp.asarray(0), jnp.zeros(6), road_input(road, 0.0)[1], observer.init())
+    w0 = road.w[0, 0] if table else road_input(road, 0.0)[1]
+    carry = (jnp.asarray(0), jnp.zeros(6), w0, observer.init())
+    xs = (road.w, road.zr, road.w_sample) if table else None
     if block is None:
-        (_, _, _, acc), ys = jax.lax.scan(interval, carry, None, length=n_steps)
+        (_, _, _, acc), ys = jax.lax.scan(interval, carry, xs, length=n_steps)
         return acc, ys
     if record or n_steps % block:
         raise ValueError(f"checkpoint_block {block} must divide n_steps {n_steps}, without record")
+    if xs is not None:
+        xs = jax.tree_util.tree_map(lambda a: a.reshape(n_steps // block, block, *a.shape[1:]), xs)
 
     @jax.checkpoint
-    def run_block(carry, _):
-        return jax.lax.scan(interval, carry, None, length=block)[0], None
+    def run_block(carry, xs):
+        return jax.lax.scan(interval, carry, xs, length=block)[0], None
 
-    (_, _, _, acc), _ = jax.lax.scan(run_block, carry, None, length=n_steps // block)
+    (_, _, _, acc), _ = jax.lax.scan(run_block, carry, xs, length=n_steps // block)
     return acc, None
 
 

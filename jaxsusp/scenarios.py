@@ -18,6 +18,7 @@ A scenario file::
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -191,14 +192,23 @@ def simulate_scenarios(sset: ScenarioSet, K, eps=1.0, dt: float = DEFAULT_DT,
     """Metrics of N gain sets ``K`` (N, 2, 6) on every scenario: arrays of shape (S, N).
 
     Scenarios with the same horizon run in one batched call, road and plant paired along the
-    scenario axis; ``eps`` as in :func:`jaxsusp.simulate.simulate_batch`.
+    scenario axis; every horizon's call is dispatched before any is collected.  ``eps`` as in
+    :func:`jaxsusp.simulate.simulate_batch`.
     """
-    from .simulate import simulate_batch
+    from .simulate import dispatch_batch
 
     K = np.asarray(K, float)
     out = [np.array(v) for v in flagged_metrics((len(sset), K.shape[0]), 0)]
-    for d, idx, plants, roads in sset.by_duration():
-        m = simulate_batch(plants, K, roads, d, dt, paired=True, stiff=stiff, eps=eps)
-        for f, arr in zip(out, m):
+    started = [(idx, dispatch_batch(plants, K, roads, d, dt, paired=True, stiff=stiff, eps=eps))
+               for d, idx, plants, roads in _horizon_batches(sset)]
+    for idx, collect in started:
+        for f, arr in zip(out, collect()):
             f[idx] = np.asarray(arr)
     return Metrics(*out)
+
+
+@functools.lru_cache(maxsize=8)
+def _horizon_batches(sset: ScenarioSet):
+    """``sset.by_duration()``, built once per set: a search simulates the same set every
+    generation, and the same stacked roads let the simulator reuse their tables."""
+    return sset.by_duration()

@@ -18,6 +18,8 @@ module is the host-side scheduler around it:
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from functools import partial
 
 import jax
@@ -35,11 +37,11 @@ from .metrics import (
 )
 from .params import PlantParams
 from .roads import Road
-from .rollout import Trajectory, rollout
+from .rollout import RoadTable, Trajectory, road_table, rollout
 from .solvers import RK4, Adaptive, Rosenbrock
 from .stepsize import substeps_for
 
-__all__ = ["simulate", "simulate_batch", "substeps_of", "solver_histogram", "Trajectory"]
+__all__ = ["simulate", "simulate_batch", "dispatch_batch", "substeps_of", "solver_histogram", "Trajectory"]
 
 #: RK4 substep counts above this go to the Rosenbrock path.  Measured (experiments/
 #: bench_sim.py, batches of 256 alike members, 5 s of road (25), 2 cores): per member, RK4 at
@@ -162,12 +164,13 @@ STATIC_GROUP = 256
 def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batched,
                plant_batched, paired) -> Metrics:
     """vmap of :func:`rollout` over gains (and roads, plants), with the solver of
-    ``static_route`` (a :func:`_route` code); None: RK4 with a traced ``substeps``, so that a
-    genetic algorithm's small groups with varying substep counts reuse one program per
-    bucket size.
+    ``static_route`` (a :func:`_route` code); ``"rk4"`` or ``"ros2"``: that method with a
+    traced ``substeps``, so that a genetic algorithm's small groups with varying substep
+    counts reuse one program per bucket size.  ``road``: a Road or its RoadTable.
     """
     observer = MetricsObserver(dt)
-    solver = RK4(substeps) if static_route is None else _solver(static_route)
+    traced = {"rk4": RK4, "ros2": Rosenbrock}
+    solver = traced[static_route](substeps) if static_route in traced else _solver(static_route)
 
     def one(p, K, eps, road):
         return rollout(p, FuzzyPDC(K, eps), road, solver, observer, n_steps, dt)[0]
@@ -182,12 +185,62 @@ def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batche
     return fn(p, K, eps, road)
 
 
+#: Tabulated roads (:class:`~jaxsusp.rollout.RoadTable`) are kept for reuse across calls (a
+#: search or grid simulates the same scenario set every generation) up to this many, and
+#: only while one is at most TABLE_BYTES; a longer horizon rotates phasors in the loop.
+TABLE_CACHE = 32
+TABLE_BYTES = 64 << 20
+_tables: OrderedDict = OrderedDict()
+
+
+def _replicate(tree):
+    """Place ``tree`` whole on every local device (the gain axis is sharded; the road is not)."""
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        return tree
+    mesh = Mesh(np.array(devices), ("batch",))
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+@partial(jax.jit, static_argnames=("n_steps", "dt", "width", "batched"))
+def _build_table(road, n_steps, dt, substeps, width, batched) -> RoadTable:
+    """One compiled builder per (horizon, width): the substep count is traced."""
+    build = partial(road_table, n_steps=n_steps, dt=dt, substeps=substeps, width=width)
+    return jax.vmap(build)(road) if batched else build(road)
+
+
+def _road_for(road: Road, n_steps: int, dt: float, substeps: int, width: int, batched: bool):
+    """The road a group integrates on: its :class:`RoadTable` (cached by the road's content
+    and the schedule), or ``road`` itself when the table would exceed :data:`TABLE_BYTES`."""
+    leaves = [np.asarray(v) for v in jax.tree_util.tree_leaves(road)]
+    rows = leaves[0].shape[0] if batched else 1
+    if rows * n_steps * (width + 2) * 8 > TABLE_BYTES:
+        return road
+    digest = hashlib.sha1(b"".join(v.tobytes() + str(v.shape).encode() for v in leaves)).hexdigest()
+    key = (digest, n_steps, float(dt), int(substeps), int(width), bool(batched))
+    if key in _tables:
+        _tables.move_to_end(key)
+        return _tables[key]
+    table = _replicate(_build_table(road, n_steps, float(dt), jnp.asarray(int(substeps)), int(width), batched))
+    _tables[key] = table
+    while len(_tables) > TABLE_CACHE:
+        _tables.popitem(last=False)
+    return table
+
+
 def _leading(tree) -> int | None:
     leaves = [np.shape(v) for v in jax.tree_util.tree_leaves(tree)]
     return leaves[0][0] if leaves and len(leaves[0]) else None
 
 
-def simulate_batch(
+def simulate_batch(p: PlantParams, K: Float[Array, "N 2 6"], road: Road, duration: float = 5.0,
+                   dt: float = DEFAULT_DT, **options) -> Metrics:
+    """Metrics of N PDC gain sets, optionally over R stacked roads and P stacked plants: see
+    :func:`dispatch_batch` (this is it, collected)."""
+    return dispatch_batch(p, K, road, duration, dt, **options)()
+
+
+def dispatch_batch(
     p: PlantParams,
     K: Float[Array, "N 2 6"],
     road: Road,
@@ -198,8 +251,10 @@ def simulate_batch(
     stiff: str = "implicit",
     eps: Float[Array, " N"] | float = 1.0,
     paired: bool = False,
-) -> Metrics:
-    """Metrics of N PDC gain sets, optionally over R stacked roads and P stacked plants.
+):
+    """Start the simulation of N PDC gain sets (optionally over R stacked roads and P stacked
+    plants) and return a function that waits for it and returns its :class:`Metrics`; the
+    device works while the caller dispatches more (e.g. a scenario set's other horizons).
 
     ``K``: ``(N, 2, 6)``; ``eps``: the sector ε each set was designed at, ``(N,)`` or one
     number (1: unknown, so every saturated sample counts against ``cert_violation``).  With
@@ -241,15 +296,24 @@ def simulate_batch(
             idx = members[start : start + CHUNK]
             size = _bucket(idx.size, jax.local_device_count())
             padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
-            # RK4 groups below STATIC_GROUP share one program with a traced substep count.
-            static = int(r) if (r < 0 or size >= STATIC_GROUP) else None
-            m = _run_gains(p, _shard(K[padded]), _shard(eps[padded]), road, n, float(dt),
-                           jnp.asarray(max(int(r), 1)), static, road_batched, plant_batched, paired)
+            # Groups below STATIC_GROUP share one program per method with a traced substep
+            # count (and one table width): no unrolling, and no compilation per count.
+            steps = ROSENBROCK_SUBSTEPS if r == _ROS2 else int(r)
+            traced = r != _ADAPTIVE and size < STATIC_GROUP
+            static = ("ros2" if r == _ROS2 else "rk4") if traced else int(r)
+            width = 2 * max(RK4_SUBSTEP_LIMIT, ROSENBROCK_SUBSTEPS) + 1 if traced else 2 * steps + 1
+            on = road if r == _ADAPTIVE else _road_for(road, n, dt, steps, width, road_batched)
+            m = _run_gains(p, _shard(K[padded]), _shard(eps[padded]), on, n, float(dt),
+                           jnp.asarray(steps if r != _ADAPTIVE else 1), static, road_batched, plant_batched, paired)
             pending.append((idx, m))
-    for idx, m in pending:
-        for field, arr in zip(out, m):
-            field[..., idx] = np.asarray(arr)[..., : idx.size]
-    return Metrics(*out)
+
+    def collect() -> Metrics:
+        for idx, m in pending:
+            for field, arr in zip(out, m):
+                field[..., idx] = np.asarray(arr)[..., : idx.size]
+        return Metrics(*out)
+
+    return collect
 
 
 def batch_substeps(p: PlantParams, K: np.ndarray, dt: float, plant_batched: bool = False) -> np.ndarray:

@@ -59,3 +59,20 @@ def test_batch_rejects_bad_shapes(plant, road):
         js.simulate_batch(plant, np.zeros((3, 6)), road)
     with pytest.raises(js.InputError):
         js.simulate_batch(plant, np.zeros((1, 2, 6)), road, duration=-1.0)
+
+
+def test_paired_batch_on_tabulated_roads_matches_scipy(reference, gains):
+    """The batch path reads ISO and bump roads off a table (computed once per schedule):
+    against solve_ivp (DOP853, rtol 1e-10) its RMS metrics agree to 1e-6, for RK4 at 3
+    (paper24) and at 12 (paper26) substeps, each plant on its own road."""
+    roads = [js.iso8608_road("C", speed=12.0, seed=4, n_components=200),
+             js.bump_road(height=0.02, length=3.0, speed=6.0, start=0.2)]
+    plants = [js.plant_params(), js.plant_params(ms=370.0)]
+    m = js.simulate_batch(stack_params(plants), gains[:2], js.stack_roads(roads), duration=2.0, paired=True)
+    assert m.rms_accel.shape == (2, 2) and np.all(m.valid)
+    for s, (p, r) in enumerate(zip(plants, roads)):
+        for j, name in enumerate(("paper24", "paper26")):
+            ref, _ = reference(("tabulated", s, name), p, "fuzzy", gains[j], r, duration=2.0)
+            assert ref["success"]
+            for key in ("rms_accel", "rms_zs", "rms_tyre_load"):
+                assert getattr(m, key)[s, j] == pytest.approx(ref[key], rel=1e-6), (s, name, key)
