@@ -75,9 +75,9 @@ class TuneConfig:
     max_halvings: int = 3
     min_trust: float = 1e-3  #: stop once retractions shrank the step below this fraction
     #: hard constraints on every kept step (None: the penalties alone).  From the search's best
-    #: on ``train``, 40 steps with the penalties alone took W_k 0.545 -> 0.466 but lifted the
+    #: on ``train``, the penalties alone took W_k 0.545 -> 0.462 in 16 steps but lifted the
     #: light car's tyre and saturated 1.9 % of the time on iso-C:5@12; with the envelope held,
-    #: 0.545 -> 0.522 and every training scenario still inside it.
+    #: 0.545 -> 0.522 in 6, every training and validation scenario still inside it.
     envelope: Envelope | None = field(default_factory=Envelope)
 
     def scenario_set(self, p: PlantParams | None = None) -> ScenarioSet:
