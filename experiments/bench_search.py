@@ -3,9 +3,12 @@
 Runs a seeded search (solves over the local process pool, one batched simulation per
 generation) and reports evaluations per second end to end, with the time split into solves
 and simulation, the first generation (JAX compilation, worker start) apart from the rest.
-Prints one JSON object and writes it to results/bench_search.json.
+The simulation time is split into JAX compilation (tracing, lowering and XLA compilation,
+from jax.monitoring's compile events) and the rest, per generation, and each generation's
+solver histogram (members per RK4 substep count / stiff path, over the horizon's plants) is
+recorded.  Prints one JSON object and writes it to results/bench_search.json.
 
-    .venv/bin/python experiments/bench_search.py [--population 16] [--generations 4]
+    .venv/bin/python experiments/bench_search.py [--population 16] [--generations 4] [--synth backend=jax]
 """
 
 from __future__ import annotations
@@ -20,9 +23,28 @@ from pathlib import Path
 import jaxsusp
 
 jaxsusp.configure()  # float64 and one XLA host device per core, before any array
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
 import search.evaluate as ev  # noqa: E402
+from jaxsusp.simulate import solver_histogram  # noqa: E402
 from search.executors import SolvePool  # noqa: E402
 from search.ga import SearchConfig, run_search  # noqa: E402
+
+
+def _histogram(setup, K) -> dict:
+    """Members per solver path on the set's longest horizon (its plants' stiffest step)."""
+    if not K:
+        return {}
+    _, _, plants, _ = setup.scenario_set().by_duration()[-1]
+    return solver_histogram(plants, np.stack(K), setup.dt, plant_batched=True, stiff=setup.stiff)
+
+
+def _substep_ratio(sims) -> float | None:
+    """Most RK4 substeps of a member over the median member's, over every generation: an
+    upper bound on their cost ratio (each sample's observation costs the same for all)."""
+    sub = [int(path[4:]) for g in sims for path, n in g["paths"].items() if path.startswith("rk4x") for _ in range(n)]
+    return round(max(sub) / float(np.median(sub)), 2) if sub else None
 
 
 def main() -> None:
@@ -31,17 +53,33 @@ def main() -> None:
     ap.add_argument("--generations", type=int, default=4)
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--scenarios", default="train", help="scenario set (preset or file)")
+    ap.add_argument("--synth", action="append", default=[], metavar="NAME=VALUE",
+                    help="synthesis option, e.g. backend=jax (repeatable)")
     ap.add_argument("--out", default="results/bench_search.json")
     args = ap.parse_args()
+    synth = ev.check_synth_options(dict(o.split("=", 1) for o in args.synth))
     cfg = SearchConfig(generations=args.generations, population=args.population, seed=0,
-                       scenarios=args.scenarios)
-    sim_time, gen_times = [0.0], []
+                       scenarios=args.scenarios, synth_options=synth)
+    sim_time, gen_times, sims = [0.0], [], []
+    compiling, compile_s = [False], [0.0]
+
+    def on_event(event, duration, **_):  # JAX's compile events, counted during simulations
+        if compiling[0] and event.startswith("/jax/core/compile/"):
+            compile_s[0] += duration
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
     real_sim = ev.simulate_records
 
     def timed_sim(records, setup):  # wraps the batched simulation to split the time
+        ok = [r["K"] for r in records if r["status"] == ev.OK]
+        compile_s[0], compiling[0] = 0.0, True
         t = time.perf_counter()
         real_sim(records, setup)
-        sim_time[0] += time.perf_counter() - t
+        dt = time.perf_counter() - t
+        compiling[0] = False
+        sim_time[0] += dt
+        sims.append({"designs": len(ok), "seconds": round(dt, 3), "compile_s": round(compile_s[0], 3),
+                     "paths": _histogram(setup, ok)})
 
     ev.simulate_records = timed_sim
     t_pool = time.perf_counter()
@@ -70,12 +108,17 @@ def main() -> None:
             round((n - per_gen) / later, 3) if later > 0 else None,
         "first_generation_s": round(gen_times[0], 2),
         "simulation_s": round(sim_time[0], 2),
+        "simulation_compile_s": round(sum(g["compile_s"] for g in sims), 2),
+        "simulation_after_first_generation_s": round(sum(g["seconds"] for g in sims[1:]), 2),
+        "simulations_per_generation": sims,
+        "max_rk4_substeps_vs_median": _substep_ratio(sims),
         "pool_start_s": round(pool_start, 2),
         "mean_solve_s": round(sum(solve) / len(solve), 3) if solve else None,
         "workers": pool.workers,
         "ok": sum(r["status"] == "ok" for r in res.records),
         "config": {"population": args.population, "generations": args.generations,
-                   "scenarios": args.scenarios},
+                   "scenarios": args.scenarios, "synth": synth},
+        "device": str(jax.devices()[0].platform), "n_devices": jax.local_device_count(),
         "machine": {"cpus": len(os.sched_getaffinity(0)), "python": platform.python_version()},
     }
     print(json.dumps(out))

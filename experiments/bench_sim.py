@@ -8,9 +8,11 @@ histogram (members per RK4 substep count / stiff path).  A second table prices e
 per member against the ordinary (paper24-like) one: paper26-like sets (RK4 at 12
 substeps), paper27-like ones (24 RK4 substeps: the ROS2 path) and stiff sets (spool gain
 ×2000, ROS2 too).  Prints the device and the tables, writes results/bench_sim.json;
-``--json`` prints one JSON line; ``--quick``: a 0.5 s horizon and small sizes, under 30 s.
+``--json`` prints one JSON line; ``--quick``: a 0.5 s horizon and small sizes, under 30 s;
+``--road SPEC`` another road of the road grammar (e.g. ``iso-C:4@8``, 200 sinusoids: the
+search's scenario sets are mostly such roads).
 
-    python experiments/bench_sim.py [--quick] [--json] [--sizes 1 256 4096]
+    python experiments/bench_sim.py [--quick] [--json] [--sizes 1 256 4096] [--road paper]
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import numpy as np  # noqa: E402
 from jaxsusp.io import write_json  # noqa: E402
 from jaxsusp.metrics import MetricsObserver  # noqa: E402
 from jaxsusp.reference import reference_simulate  # noqa: E402
+from jaxsusp.roads import parse_road_spec  # noqa: E402
 from jaxsusp.rollout import rollout  # noqa: E402
 from jaxsusp.simulate import solver_histogram  # noqa: E402
 from jaxsusp.solvers import Adaptive  # noqa: E402
@@ -88,11 +91,13 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, help="horizon [s] (default 5, quick 0.5)")
     ap.add_argument("--n-ref", type=int, help="designs integrated by scipy (default 4, quick 1)")
     ap.add_argument("--n-paths", type=int, help="members per batch in the path-cost table (default 256, quick 32)")
+    ap.add_argument("--road", default="paper", help="road spec (default: paper, road (25))")
     ap.add_argument("--out", default="results/bench_sim.json")
     args = ap.parse_args(argv)
     sizes = args.sizes or ([1, 256] if args.quick else [1, 256, 4096])
     duration = args.duration or (0.5 if args.quick else 5.0)
-    p, road = js.plant_params(), js.paper_road()
+    spec = parse_road_spec(args.road)
+    p, road = js.plant_params(), spec.build()
     n_ref = args.n_ref or (1 if args.quick else 4)
     Kref = gain_sets(max(n_ref, 1))[:n_ref]
 
@@ -123,6 +128,7 @@ def main(argv=None) -> int:
         "benchmark": "bench_sim",
         "device": str(jax.devices()[0].platform), "n_devices": jax.local_device_count(),
         "machine": platform.processor() or platform.machine(), "duration_s": duration,
+        "road": spec.label,
         "dtype": "float64", "rows": rows,
         "scipy_seconds_per_design": scipy_per_design,
         "diffrax_tsit5": {"n": n_dfx, "designs_per_second": n_dfx / dsecs, "max_rel_error_vs_scipy": derr},
@@ -138,7 +144,7 @@ def main(argv=None) -> int:
         print(json.dumps(result))
     else:
         print(f"device: {result['device']} x{result['n_devices']} ({result['machine']}), "
-              f"{duration:g} s of road (25), float64")
+              f"{duration:g} s of road {spec.label}, float64")
         print(f"scipy solve_ivp DOP853 (rtol 1e-10): {scipy_per_design:.2f} s per design")
         print(f"{'N':>6} {'seconds':>9} {'designs/s':>10} {'speedup':>8} {'valid':>6} {'max rel err':>11}  paths")
         for r in rows:

@@ -34,8 +34,9 @@ from .solvers import RK4, Adaptive, LowRankJacobian, Rosenbrock, diffrax_solver,
 
 
 class RoadTable(eqx.Module):
-    """A road sampled on one fixed-step schedule: n sample intervals of ``dt``, ``substeps``
-    steps of h = dt / substeps each.
+    """A road sampled for fixed steps: at t_k + i·dt/(2L), i = 0…2L, in each of n sample
+    intervals of ``dt``, L = ``substeps``.  A solver at s substeps, s dividing L, reads its
+    step's start, middle and end every L/s columns: one table serves every step count.
 
     Why: on the search's scenario sets (200-component ISO roads) the road's phasors cost
     5–10× the closed loop of a small batch (measured, 6 paired scenarios, 2 gain sets, 5 s:
@@ -44,48 +45,40 @@ class RoadTable(eqx.Module):
     to rounding (rotations accumulate none here: each node is computed from t_k directly).
     """
 
-    #: w [m/s] at t_k + i·h/2, i = 0…2·substeps, per interval k ``(n, W)``; W ≥ 2·substeps + 1
-    #: (columns beyond are unused padding, so that tables of several step counts share a shape).
-    w: Float[Array, "n W"]
+    w: Float[Array, "n W"]  #: w [m/s] at the nodes, per interval ``(n, 2L + 1)``
     zr: Float[Array, " n"]  #: z_r [m] at the sample times t_{k+1}
     w_sample: Float[Array, " n"]  #: w [m/s] at the sample times t_{k+1} (exact, as road_input)
+    substeps: int = eqx.field(static=True, default=1)  #: L
 
 
 #: A road without sinusoids or bump: observe() on it gives the road-free outputs.
 _NO_ROAD = Road(np.zeros(0), np.zeros(0), np.zeros(0))  # numpy: importing starts no JAX backend
 
 
-def road_table(road: Road, n_steps: int, dt: float, substeps, width: int | None = None) -> RoadTable:
-    """:class:`RoadTable` of ``road`` for ``n_steps`` intervals of ``dt`` [s], ``substeps``
-    steps each; ``width`` ≥ 2·substeps + 1 columns (default: exactly that; with a given width
-    ``substeps`` may be traced, so that one compiled table builder serves every count).
+def road_table(road: Road, n_steps: int, dt: float, substeps: int) -> RoadTable:
+    """:class:`RoadTable` of ``road`` for ``n_steps`` intervals of ``dt`` [s], its nodes the
+    half steps of ``substeps`` (static int) steps per interval.
 
     The sinusoids' velocity at node i of interval k is Σ_m A_m cos(θ_m(t_k) + i·π f_m h)
-    with A_m = 2π f_m a_m: the angle-sum formula makes the whole table two matrix products,
-    ``(n, M) @ (M, 2s)`` (measured: the phasor rotation over 6 × 5000 intervals, 200
-    sinusoids, 12 substeps took 3.6 s; these products take a few tens of ms).  The bump's
-    part is added at the phasor path's node times t_k + j·h (+ h/2).
+    with A_m = 2π f_m a_m, h = dt / substeps: the angle-sum formula makes the whole table two
+    matrix products ``(n, M) @ (M, 2L)`` (measured: rotating phasors over 6 × 5000
+    intervals, 200 sinusoids, 12 substeps took 3.6 s; the products take a few tens of ms).
+    The bump's part is added at the node times t_k + j·h (+ h/2), as the phasor path does.
     """
-    width = 2 * substeps + 1 if width is None else int(width)
-    if isinstance(substeps, int) and width < 2 * substeps + 1:
-        raise ValueError(f"width {width} < 2·substeps + 1 = {2 * substeps + 1}")
     h = dt / substeps
     k = jnp.arange(n_steps)
     t0 = k * dt
     theta = 2.0 * jnp.pi * road.freq * t0[:, None] + road.phase  # (n, M)
-    i = jnp.arange(1, width)
-    alpha = jnp.pi * road.freq * h * i[:, None]  # (W - 1, M): node i is i half steps on
+    i = jnp.arange(1, 2 * substeps + 1)
+    alpha = jnp.pi * road.freq * h * i[:, None]  # (2L, M): node i is i half steps on
     amp = road.amp * 2.0 * jnp.pi * road.freq
     nodes = jnp.cos(theta) @ (amp * jnp.cos(alpha)).T - jnp.sin(theta) @ (amp * jnp.sin(alpha)).T
-    j = (i - 1) // 2  # the substep of node i; odd i: its middle, even i: its end
-    t = t0[:, None] + j * h + jnp.where(i % 2 == 1, 0.5 * h, h)
-    nodes = jnp.where(i <= 2 * substeps, nodes + bump_velocity(road, t), 0.0)  # padding: 0
+    j = (i - 1) // 2  # the step of node i; odd i: its middle, even i: its end
+    nodes = nodes + bump_velocity(road, t0[:, None] + j * h + jnp.where(i % 2 == 1, 0.5 * h, h))
     # Column 0 is the previous interval's end, carried as the phasor path carries it.
-    end = jax.lax.dynamic_index_in_dim(nodes, 2 * substeps - 1, axis=1, keepdims=False)
-    first = jnp.concatenate([road_input(road, 0.0)[1][None], end[:-1]])
-    w = jnp.concatenate([first[:, None], nodes], axis=1)
+    first = jnp.concatenate([road_input(road, 0.0)[1][None], nodes[:-1, -1]])
     zr, ws = jax.vmap(lambda t: road_input(road, t))(t0 + dt)  # at the scan's t0 + dt
-    return RoadTable(w, zr, ws)
+    return RoadTable(jnp.concatenate([first[:, None], nodes], axis=1), zr, ws, substeps)
 
 
 class Trajectory(NamedTuple):
@@ -106,7 +99,7 @@ def rollout(plant: PlantParams, controller: Controller, road: Road | RoadTable, 
     ``jax.checkpoint``-ed blocks of that many samples, so that reverse-mode memory grows like
     n/block + block instead of n (tuning uses ~sqrt(n)).  No stability check is made here:
     the caller chooses the solver (:func:`jaxsusp.stepsize.substeps_for`).  ``road`` may be a
-    :class:`RoadTable` of this schedule (fixed-step solvers, the table's substeps = the solver's).
+    :class:`RoadTable` (fixed-step solvers whose substep count divides the table's).
     """
     m = plant_matrices(plant)
 
@@ -155,6 +148,9 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
     rk4 = isinstance(solver, RK4)
     table = isinstance(road, RoadTable)
     rot = None if table else half_step_rotation(road, h)
+    if table and static and road.substeps % substeps:
+        raise ValueError(f"a table of {road.substeps} substeps serves no solver of {substeps}")
+    stride = road.substeps // substeps if table else None  # columns per half step
 
     def step(x, w, wm, w1):
         return rk4_step(field, x, h, w, wm, w1) if rk4 else ros2_step(field, x, h, w, w1, jac)
@@ -166,7 +162,8 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
             nodes, zr, w_sample = row
 
             def body(j, x):
-                return step(x, nodes[2 * j], nodes[2 * j + 1], nodes[2 * j + 2])
+                i = 2 * j * stride
+                return step(x, nodes[i], nodes[i + stride], nodes[i + 2 * stride])
 
             x = jax.lax.fori_loop(0, substeps, body, x, **unroll)
             s = sample(x, t0 + dt, (zr, w_sample))

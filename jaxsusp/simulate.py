@@ -19,6 +19,7 @@ module is the host-side scheduler around it:
 from __future__ import annotations
 
 import hashlib
+import math
 from collections import OrderedDict
 from functools import partial
 
@@ -39,7 +40,7 @@ from .params import PlantParams
 from .roads import Road
 from .rollout import RoadTable, Trajectory, road_table, rollout
 from .solvers import RK4, Adaptive, Rosenbrock
-from .stepsize import substeps_for
+from .stepsize import LADDER, substeps_for
 
 __all__ = ["simulate", "simulate_batch", "dispatch_batch", "substeps_of", "solver_histogram", "Trajectory"]
 
@@ -188,8 +189,11 @@ def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batche
 #: Tabulated roads (:class:`~jaxsusp.rollout.RoadTable`) are kept for reuse across calls (a
 #: search or grid simulates the same scenario set every generation) up to this many, and
 #: only while one is at most TABLE_BYTES; a longer horizon rotates phasors in the loop.
-TABLE_CACHE = 32
+TABLE_CACHE = 16
 TABLE_BYTES = 64 << 20
+#: Substeps of the one table per road and horizon: the least common multiple of every count
+#: a batch integrates at (RK4's up to RK4_SUBSTEP_LIMIT, ROS2's), so that each reads it.
+TABLE_SUBSTEPS = math.lcm(*(int(v) for v in LADDER[LADDER <= RK4_SUBSTEP_LIMIT]), ROSENBROCK_SUBSTEPS)
 _tables: OrderedDict = OrderedDict()
 
 
@@ -202,30 +206,37 @@ def _replicate(tree):
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
 
 
-@partial(jax.jit, static_argnames=("n_steps", "dt", "width", "batched"))
-def _build_table(road, n_steps, dt, substeps, width, batched) -> RoadTable:
-    """One compiled builder per (horizon, width): the substep count is traced."""
-    build = partial(road_table, n_steps=n_steps, dt=dt, substeps=substeps, width=width)
+@partial(jax.jit, static_argnames=("n_steps", "dt", "batched"))
+def _build_table(road, n_steps, dt, batched) -> RoadTable:
+    build = partial(road_table, n_steps=n_steps, dt=dt, substeps=TABLE_SUBSTEPS)
     return jax.vmap(build)(road) if batched else build(road)
 
 
-def _road_for(road: Road, n_steps: int, dt: float, substeps: int, width: int, batched: bool):
-    """The road a group integrates on: its :class:`RoadTable` (cached by the road's content
+def _road_for(road: Road, n_steps: int, dt: float, batched: bool):
+    """The road a batch integrates on: its :class:`RoadTable` (cached by the road's content
     and the schedule), or ``road`` itself when the table would exceed :data:`TABLE_BYTES`."""
     leaves = [np.asarray(v) for v in jax.tree_util.tree_leaves(road)]
     rows = leaves[0].shape[0] if batched else 1
-    if rows * n_steps * (width + 2) * 8 > TABLE_BYTES:
+    if rows * n_steps * (2 * TABLE_SUBSTEPS + 3) * 8 > TABLE_BYTES:
         return road
     digest = hashlib.sha1(b"".join(v.tobytes() + str(v.shape).encode() for v in leaves)).hexdigest()
-    key = (digest, n_steps, float(dt), int(substeps), int(width), bool(batched))
+    key = (digest, n_steps, float(dt), bool(batched))
     if key in _tables:
         _tables.move_to_end(key)
         return _tables[key]
-    table = _replicate(_build_table(road, n_steps, float(dt), jnp.asarray(int(substeps)), int(width), batched))
-    _tables[key] = table
+    _tables[key] = _replicate(_build_table(road, n_steps, float(dt), batched))
     while len(_tables) > TABLE_CACHE:
         _tables.popitem(last=False)
-    return table
+    return _tables[key]
+
+
+def _calls(route: np.ndarray) -> list[tuple[np.ndarray, int]]:
+    """The calls of a batch: (members, route code), a group per route cut into chunks of
+    :data:`CHUNK`.  (One call for the small RK4 groups together, each member at its own
+    count under a vmapped loop bound, measured slower than a call per count: 9.6–10.0 s
+    against 1.0–1.5 s for a search generation of 24 designs on the train set.)"""
+    return [(members[i:i + CHUNK], int(r)) for r in np.unique(route[route != _FLAGGED])
+            for members in [np.flatnonzero(route == r)] for i in range(0, members.size, CHUNK)]
 
 
 def _leading(tree) -> int | None:
@@ -289,23 +300,20 @@ def dispatch_batch(
     finite = np.all(np.isfinite(K), axis=(1, 2))
     flags = np.select([~finite, sub < 0, route == _FLAGGED], [FLAG_NONFINITE, FLAG_UNSTABLE, FLAG_TOO_STIFF], 0)
     out = [np.array(v) for v in flagged_metrics(lead + (K.shape[0],), flags)]
-    pending = []  # dispatch every chunk first (JAX runs them asynchronously), then collect
-    for r in np.unique(route[route != _FLAGGED]):
-        members = np.flatnonzero(route == r)
-        for start in range(0, members.size, CHUNK):
-            idx = members[start : start + CHUNK]
-            size = _bucket(idx.size, jax.local_device_count())
-            padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
-            # Groups below STATIC_GROUP share one program per method with a traced substep
-            # count (and one table width): no unrolling, and no compilation per count.
-            steps = ROSENBROCK_SUBSTEPS if r == _ROS2 else int(r)
-            traced = r != _ADAPTIVE and size < STATIC_GROUP
-            static = ("ros2" if r == _ROS2 else "rk4") if traced else int(r)
-            width = 2 * max(RK4_SUBSTEP_LIMIT, ROSENBROCK_SUBSTEPS) + 1 if traced else 2 * steps + 1
-            on = road if r == _ADAPTIVE else _road_for(road, n, dt, steps, width, road_batched)
-            m = _run_gains(p, _shard(K[padded]), _shard(eps[padded]), on, n, float(dt),
-                           jnp.asarray(steps if r != _ADAPTIVE else 1), static, road_batched, plant_batched, paired)
-            pending.append((idx, m))
+    pending = []  # dispatch every call first (JAX runs them asynchronously), then collect
+    calls = _calls(route)
+    table = _road_for(road, n, dt, road_batched) if any(r != _ADAPTIVE for _, r in calls) else road
+    for idx, r in calls:
+        size = _bucket(idx.size, jax.local_device_count())
+        padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
+        # Groups below STATIC_GROUP share one program per method with a traced substep count:
+        # no unrolling, and no compilation per count.
+        traced = r != _ADAPTIVE and size < STATIC_GROUP
+        static = ("ros2" if r == _ROS2 else "rk4") if traced else int(r)
+        steps = jnp.asarray(ROSENBROCK_SUBSTEPS if r == _ROS2 else max(r, 1))
+        m = _run_gains(p, _shard(K[padded]), _shard(eps[padded]), road if r == _ADAPTIVE else table,
+                       n, float(dt), steps, static, road_batched, plant_batched, paired)
+        pending.append((idx, m))
 
     def collect() -> Metrics:
         for idx, m in pending:

@@ -96,24 +96,22 @@ def test_members_between_the_limits_take_ros2_in_every_mode(plant, road, referen
     assert m.rms_zs[0] == pytest.approx(ref["rms_zs"], rel=1e-4)
 
 
-@pytest.mark.parametrize("substeps", [3, jnp.asarray(3)])
-def test_road_table_is_the_road_at_every_node(substeps):
+def test_road_table_is_the_road_at_every_node():
     """Each node of a tabulated road (angle-sum products) is road_input's exact trigonometric
-    value at t_k + i·h/2; the padding columns are zero; the samples are road_input's at t_{k+1}."""
+    value at t_k + i·h/2; its samples are road_input's at t_{k+1}."""
     from jaxsusp.roads import road_input
     from jaxsusp.rollout import road_table
 
     iso = js.iso8608_road("C", speed=12.0, seed=5, n_components=200)
     bump = js.bump_road(height=0.05, length=3.0, speed=6.0, start=0.01)
-    dt, n, s, width = 1e-3, 40, 3, 11
+    dt, n, s = 1e-3, 40, 6
     for road in (iso, bump):
-        tab = road_table(road, n, dt, substeps, width)
+        tab = road_table(road, n, dt, s)
         t = np.arange(n)[:, None] * dt + np.arange(2 * s + 1)[None] * dt / (2 * s)
         exact = np.vectorize(lambda tk: float(road_input(road, tk)[1]))(t)
         scale = np.max(np.abs(exact))
-        assert scale > 0
-        np.testing.assert_allclose(np.asarray(tab.w)[:, : 2 * s + 1], exact, rtol=0, atol=1e-12 * scale)
-        assert np.all(np.asarray(tab.w)[:, 2 * s + 1:] == 0.0)
+        assert scale > 0 and np.shape(tab.w) == (n, 2 * s + 1)
+        np.testing.assert_allclose(np.asarray(tab.w), exact, rtol=0, atol=1e-12 * scale)
         zr, w = zip(*(road_input(road, (k + 1) * dt) for k in range(n)))
         np.testing.assert_allclose(np.asarray(tab.zr), np.array(zr, float), rtol=0, atol=1e-15)
         np.testing.assert_allclose(np.asarray(tab.w_sample), np.array(w, float), rtol=0, atol=1e-12 * scale)
