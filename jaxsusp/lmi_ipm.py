@@ -64,13 +64,16 @@ class IPMOptions:
     #: for a −log det G objective, t₀ is at most this.  From the stage-1 point (Q̃₀₀ near the
     #: box) the B&V t₀ was 547, and centring crept along a ray with λ = 1.738 ≈ √3 for 300 steps
     #: (f₀ down 0.004 a step); from t₀ ≤ 1 it first moves to the analytic centre: optimal in 54
-    t0_max_logdet: float = 1.0  #: λ² below which a point at the final t is accepted as optimal
+    t0_max_logdet: float = 1.0
     max_iter: int = 300  #: Newton steps per phase
     box1: float = 1e4  #: phase 1's box |x_i| < box1 (any interior point will do)
     #: phase 2's box |x_i| < box (scaled coordinates); Clarabel's stage-1 Q̃ reached 1.8e7 at
     #: (0.05, 1e-7) on a flat optimum, its stage-2 Q̃ at most 2e6 on the points tried
     box: float = 1e7
-    t0_gap: float = 0.01  #: the first t gives a gap bound m/t of at most this·(1 + |f₀(z₀)|)
+    #: for a linear f₀ the first t gives a gap bound m/t of at most this·(1 + |f₀(z₀)|).  Stage 1
+    #: on 32 points of the search's range, Newton steps (median/max): 0.01 → 108/124, 0.1 → 88/95,
+    #: 1 → 79/92, 3 → 81/97, off → 82/95 (at 0.01 phase 1 began with λ ≈ 2e3 and steps of 1e-3)
+    t0_gap: float = 1.0
     debug: bool = False  #: print every Newton step (development only)
 
 
@@ -95,27 +98,31 @@ def _tril_inv(L):
     return jax.scipy.linalg.solve_triangular(L, eye, lower=True)
 
 
-def _blocks_at(Fs, x):
-    """Value of every block group at x: [(k, s, s)] from Fs [(k, n+1, s, s)]."""
-    return [F[:, 0] + jnp.einsum("i,kiab->kab", x, F[:, 1:]) for F in Fs]
+def _blocks_at(Fs, sup, x):
+    """Value of every block group at x: [(k, s, s)] from Fs [(k, n_g+1, s, s)], where group g
+    depends on the coordinates x[sup[g]] only."""
+    return [F[:, 0] + jnp.einsum("i,kiab->kab", x[np.asarray(i)], F[:, 1:])
+            for F, i in zip(Fs, sup)]
 
 
-def _logdet_terms(Fs, x):
+def _logdet_terms(Fs, sup, x):
     """−Σ_k log det F_k(x): value, gradient (n,), Hessian (n, n), PD flag and the W_ki.
 
-    W_ki = L⁻¹ F_ki L⁻ᵀ (k, n, s, s) per group: the line search reuses them.
+    W_ki = L⁻¹ F_ki L⁻ᵀ (k, n_g, s, s) per group, over the group's own coordinates sup[g]
+    (the line search reuses them); each group's share of g and H is added at those.
     """
     n = x.shape[0]
     val, g, H, ok, Ws = 0.0, jnp.zeros(n), jnp.zeros((n, n)), True, []
-    for F, M in zip(Fs, _blocks_at(Fs, x)):
+    for F, i, M in zip(Fs, sup, _blocks_at(Fs, sup, x)):
+        i = np.asarray(i)
         L = _chol(M)
         ok = ok & jnp.all(_pd(L))
         Li = _tril_inv(L)
         W = jnp.einsum("kab,kibc,kdc->kiad", Li, F[:, 1:], Li)
-        V = W.reshape(W.shape[0], n, -1)
+        V = W.reshape(W.shape[0], len(i), -1)
         val = val - 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)))
-        g = g - jnp.einsum("kiaa->i", W)
-        H = H + jnp.einsum("kia,kja->ij", V, V)
+        g = g.at[i].add(-jnp.einsum("kiaa->i", W))
+        H = H.at[i[:, None], i[None, :]].add(jnp.einsum("kia,kja->ij", V, V))
         Ws.append(W)
     return val, g, H, ok, Ws
 
@@ -139,11 +146,11 @@ def _newton_step(H, gr):
 _ALPHAS = (1.0, 0.8, 0.6, 0.4, 0.25, 0.12, 0.05)
 
 
-def _phi_change(Ws, d, alphas):
+def _phi_change(Ws, sup, d, alphas):
     """−Σ_k log det(I + α·D_k), D_k = Σ_i d_i W_ki, for each α (na,): +inf where not PD."""
     out = jnp.zeros(alphas.shape)
-    for W in Ws:
-        D = jnp.einsum("i,kiab->kab", d, W)
+    for W, i in zip(Ws, sup):
+        D = jnp.einsum("i,kiab->kab", d[np.asarray(i)], W)
         M = jnp.eye(D.shape[-1]) + alphas[:, None, None, None] * D[None]
         L = _chol(M)
         ld = 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diagonal(L, axis1=-2, axis2=-1))), axis=(-2, -1))
@@ -151,7 +158,7 @@ def _phi_change(Ws, d, alphas):
     return out
 
 
-def _barrier(Fs, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
+def _barrier(Fs, sup, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
     """The barrier method from the strictly feasible z0; returns (z, status, iterations, f₀).
 
     Phase 1 (``phase1``): the last coordinate of z is s, the objective is s (c = e_s), the box
@@ -167,7 +174,7 @@ def _barrier(Fs, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
 
     def parts(z):
         """((f₀, ∇f₀, ∇²f₀, W of G), (∇, ∇², all blocks PD, W of the blocks)) at z."""
-        _, g, H, ok, Ws = _logdet_terms(Fs, z)
+        _, g, H, ok, Ws = _logdet_terms(Fs, sup, z)
         if True:
             u, v = _room(z)
             g = g + box * (1.0 / u - 1.0 / v)
@@ -176,13 +183,13 @@ def _barrier(Fs, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
         if G is None:
             f = (c[1:] @ z + c[0], c[1:], jnp.zeros_like(H), None)
         else:
-            gv, gg, gH, gok, gW = _logdet_terms([G[None]], z)
+            gv, gg, gH, gok, gW = _logdet_terms([G[0][None]], [G[1]], z)
             f, ok = (gv, gg, gH, gW), ok & gok
         return f, (g, H, ok, Ws)
 
     def change(z, d, t, fpart, Ws, alphas):
         """Exact change of t·f₀ + barrier along z + α·d for each α (+inf outside)."""
-        out = _phi_change(Ws, d, alphas)
+        out = _phi_change(Ws, sup, d, alphas)
         if True:
             u, v = (r[None] for r in _room(z))
             a = alphas[:, None] * d[None] * box[None]
@@ -191,7 +198,7 @@ def _barrier(Fs, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
                                                axis=1), jnp.inf)
         if G is None:
             return out + t * alphas * (c[1:] @ d)
-        return out + t * _phi_change(fpart[3], d, alphas)
+        return out + t * _phi_change(fpart[3], [G[1]], d, alphas)
 
     (fv, fg, fH, _), (bg, bH, _, _) = parts(z0)
     # t₀ minimising the Newton decrement of t·f₀ + barrier at z0 (Boyd & Vandenberghe 11.3.1)
@@ -255,16 +262,17 @@ def _gershgorin(M):
     return jnp.min(2.0 * d - jnp.sum(jnp.abs(M), axis=-1), axis=-1)
 
 
-def _solve(groups, c, G, phat, start, m: int, opts: IPMOptions):
+def _solve(groups, sup, c, G, phat, start, m: int, opts: IPMOptions):
     """Phase 1, then phase 2, for one member from its p̂ (P+1,).
 
     ``start`` (n,): a point to begin phase 2 from if it is strictly inside every block and the
     box (NaN: none); phase 1 then ends at its first step.  Returns x (n,), status, Newton
-    steps of both phases, f₀(x).
+    steps of both phases, f₀(x).  ``groups`` (k, P+1, n_g+1, s, s) depend on the coordinates
+    sup[g] only; ``G`` is None or (its tensor (P+1, n_G+1, s, s), its coordinates).
     """
     Fs = [jnp.einsum("j,kjiab->kiab", phat, C) for C in groups]
     cm = phat @ c
-    Gm = None if G is None else jnp.einsum("j,jiab->iab", phat, G)
+    Gm = None if G is None else jnp.einsum("j,jiab->iab", phat, G[0])
     n = cm.shape[0] - 1
     finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in Fs + [cm]
                                 + ([] if Gm is None else [Gm])]))
@@ -272,15 +280,17 @@ def _solve(groups, c, G, phat, start, m: int, opts: IPMOptions):
     # phase 1 on z = (x, s): every block gets + s·I; start x = 0, s above every block's Gershgorin bound
     Fa = [jnp.concatenate([F, jnp.broadcast_to(jnp.eye(F.shape[-1]), (F.shape[0], 1)
                                                + F.shape[-2:])], 1) for F in Fs]
+    sup_a = tuple(tuple(i) + (n,) for i in sup)
     s0 = 1.0 + jnp.maximum(0.0, -jnp.min(jnp.array([jnp.min(_gershgorin(F[:, 0])) for F in Fs])))
     e_s = jnp.zeros(n + 2).at[-1].set(1.0)
     xs = jnp.where(jnp.isfinite(start), start, 0.0)
     use = (jnp.all(jnp.isfinite(start)) & jnp.all(jnp.abs(xs) < opts.box)
-           & jnp.all(jnp.array([jnp.all(_pd(_chol(M))) for M in _blocks_at(Fs, xs)])))
+           & jnp.all(jnp.array([jnp.all(_pd(_chol(M))) for M in _blocks_at(Fs, sup, xs)])))
     z0 = jnp.where(use, jnp.append(xs, -1e-300), jnp.append(jnp.zeros(n), s0))
-    z1, st1, it1, _ = _barrier(Fa, e_s, None, m + 2 * n, z0, opts, True,
+    z1, st1, it1, _ = _barrier(Fa, sup_a, e_s, None, m + 2 * n, z0, opts, True,
                                jnp.where(use, opts.box, opts.box1))
-    x, st2, it2, f0 = _barrier(Fs, cm, Gm, m + 2 * n, z1[:-1], opts, False)
+    x, st2, it2, f0 = _barrier(Fs, sup, cm, None if G is None else (Gm, G[1]), m + 2 * n,
+                               z1[:-1], opts, False)
     status = jnp.where(st1 == OPTIMAL, st2, st1)
     return x, jnp.where(finite, status, FAILED), it1 + jnp.where(st1 == OPTIMAL, it2, 0), f0
 
@@ -289,10 +299,33 @@ def _solve(groups, c, G, phat, start, m: int, opts: IPMOptions):
 # Batches
 
 
-@partial(jax.jit, static_argnames=("m", "opts"))
-def _solve_batch(groups, c, G, phat, start, m: int, opts: IPMOptions):
+@partial(jax.jit, static_argnames=("sup", "sup_G", "m", "opts"))
+def _solve_batch(groups, c, G, phat, start, sup, sup_G, m: int, opts: IPMOptions):
     """:func:`_solve` vmapped over the rows of p̂ (B, P+1) and start (B, n); float64."""
-    return jax.vmap(lambda p, z: _solve(groups, c, G, p, z, m, opts))(phat, start)
+    GG = None if G is None else (G, sup_G)
+    return jax.vmap(lambda p, z: _solve(groups, sup, c, GG, p, z, m, opts))(phat, start)
+
+
+def _support(C) -> tuple:
+    """The coordinates i a coefficient tensor (…, P+1, n+1, s, s) depends on (C[…, i+1] ≠ 0)."""
+    T = np.moveaxis(np.asarray(C), -3, 0)[1:]  # (n, …)
+    return tuple(int(i) for i in np.flatnonzero(np.any(T.reshape(len(T), -1) != 0, axis=1)))
+
+
+def split_blocks(groups: dict, n: int) -> tuple[list, tuple]:
+    """Each block of size > 1 on its own, over the coordinates it depends on; 1×1 blocks stay
+    one group over all n.  Returns (tensors (k, P+1, n_g+1, s, s), coordinates per group).
+
+    Why: the W and Hessian of a block cost n_g·s³ and n_g²·s²; stage 1's blocks depend on 29,
+    29, 27, 27 and 21 of the 35 coordinates (the (19) of one vertex has not the other's Ỹ).
+    """
+    out, sup = [], []
+    for s, C in groups.items():
+        for Cb in ([C] if s == 1 else [C[k:k + 1] for k in range(C.shape[0])]):
+            i = tuple(range(n)) if s == 1 else _support(Cb)
+            out.append(np.concatenate([Cb[:, :, :1], Cb[:, :, 1:][:, :, list(i)]], 2))
+            sup.append(i)
+    return out, tuple(sup)
 
 
 #: Rows per jitted call.  A stage-1 batch of 128 on this 2-core CPU never returned (every
@@ -321,10 +354,13 @@ class BatchedSDP:
 
     def __init__(self, sdp: AffineSDP, opts: IPMOptions = IPMOptions()):
         self.sdp, self.opts = sdp, opts
+        groups, self._sup = split_blocks(sdp.groups, sdp.n)
+        self._sup_G = None if sdp.G is None else _support(sdp.G)
         with jax.enable_x64(True):
-            self._groups = [jnp.asarray(C) for C in sdp.groups.values()]
+            self._groups = [jnp.asarray(C) for C in groups]
             self._c = jnp.asarray(sdp.c)
-            self._G = None if sdp.G is None else jnp.asarray(sdp.G)
+            self._G = None if sdp.G is None else jnp.asarray(
+                np.concatenate([sdp.G[:, :1], sdp.G[:, 1:][:, list(self._sup_G)]], 1))
 
     def solve(self, phat: np.ndarray, start: np.ndarray | None = None) -> Result:
         """Solve for every row of ``phat`` (B, P+1); rows may hold NaN (that row FAILS).
@@ -350,7 +386,7 @@ class BatchedSDP:
             out = _solve_batch(self._groups, self._c, self._G,
                                jnp.asarray(np.concatenate([phat, np.repeat(phat[:1], k, 0)])),
                                jnp.asarray(np.concatenate([start, np.repeat(start[:1], k, 0)])),
-                               self.sdp.m, self.opts)
+                               self._sup, self._sup_G, self.sdp.m, self.opts)
             x, st, it, f0 = (np.asarray(a)[:B] for a in out)
         return Result(x, st, it, self.sdp.sign * f0)
 
