@@ -137,7 +137,8 @@ def _newton_step(H, gr):
     dg = jnp.diagonal(H)
     d = 1.0 / jnp.sqrt(jnp.where(dg > 0, dg, 1.0))
     Hs = d[:, None] * H * d[None, :] + 1e-12 * jnp.eye(H.shape[0])
-    return -d * jax.scipy.linalg.cho_solve((_chol(Hs), True), d * gr)
+    dr = d if gr.ndim == 1 else d[:, None]  # gr (n,) or (n, k): k right-hand sides
+    return -dr * jax.scipy.linalg.cho_solve((_chol(Hs), True), dr * gr)
 
 
 #: Step lengths tried along each Newton direction, besides the damped 1/(1 + λ).  The damped
@@ -219,7 +220,12 @@ def _barrier(Fs, sup, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
         z, t, it, _ = state
         fpart, (bg, bH, ok, Ws) = parts(z)
         fv, fg, fH = fpart[:3]
-        d = _newton_step(t * fH + bH, t * fg + bg)
+        if G is None:  # H does not depend on t: one factorisation for both t (d = t·a + b)
+            ab = _newton_step(bH, jnp.stack([fg, bg], 1))
+            step = lambda t: t * ab[:, 0] + ab[:, 1]  # noqa: E731
+        else:
+            step = lambda t: _newton_step(t * fH + bH, t * fg + bg)  # noqa: E731
+        d = step(t)
         gap = m / t
         dec2 = -(t * fg + bg) @ d
         centred = dec2 < opts.center
@@ -231,7 +237,7 @@ def _barrier(Fs, sup, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
                             OPTIMAL, RUNNING)
         t = jnp.where(centred & (new == RUNNING), t * opts.mu, t)
         gr = t * fg + bg
-        d = _newton_step(t * fH + bH, gr)
+        d = step(t)
         lam = jnp.sqrt(jnp.maximum(-gr @ d, 0.0))
         alphas = jnp.append(jnp.array(_ALPHAS), 1.0 / (1.0 + lam))
         dphi = change(z, d, t, fpart, Ws, alphas)
