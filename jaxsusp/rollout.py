@@ -91,13 +91,15 @@ class Trajectory(NamedTuple):
 
 def rollout(plant: PlantParams, controller: Controller, road: Road | RoadTable, solver: RK4 | Rosenbrock | Adaptive,
             observer: Observer, n_steps: int, dt: float, record: bool = False,
-            checkpoint_block: int | None = None):
+            checkpoint_block: int | None = None, n_observed=None):
     """(observer result, :class:`Trajectory` or None) of one run from x(0) = 0.
 
     ``n_steps`` samples at ``dt`` [s].  ``record`` keeps the states and samples.
     ``checkpoint_block`` (fixed-step solvers only, must divide ``n_steps``): integrate in
     ``jax.checkpoint``-ed blocks of that many samples, so that reverse-mode memory grows like
-    n/block + block instead of n (tuning uses ~sqrt(n)).  No stability check is made here:
+    n/block + block instead of n (tuning uses ~sqrt(n)).  ``n_observed`` (may be traced,
+    ≤ ``n_steps``): only the first n_observed samples are observed and the result is over
+    them, so that scenarios of several horizons share one batch (run to the longest).  No stability check is made here:
     the caller chooses the solver (:func:`jaxsusp.stepsize.substeps_for`).  ``road`` may be a
     :class:`RoadTable` (fixed-step solvers whose substep count divides the table's).
     """
@@ -118,8 +120,8 @@ def rollout(plant: PlantParams, controller: Controller, road: Road | RoadTable, 
         jac = (LowRankJacobian.build(m.A0, dt / solver.substeps, rows)
                if isinstance(solver, Rosenbrock) and rows is not None else None)
         acc, ys = _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
-                                   checkpoint_block, jac)
-        result = observer.finalize(acc, n_steps)
+                                   checkpoint_block, jac, n_observed)
+        result = observer.finalize(acc, n_steps if n_observed is None else n_observed)
         xs, samples = ys if record else (None, None)
     elif isinstance(road, RoadTable):
         raise TypeError("a RoadTable serves the fixed-step solvers only; give the adaptive one the Road")
@@ -127,8 +129,10 @@ def rollout(plant: PlantParams, controller: Controller, road: Road | RoadTable, 
         if checkpoint_block is not None:
             raise ValueError("checkpoint_block applies to the fixed-step solvers only")
         xs, samples, failed = _adaptive_solve(field, sample, road, solver, n_steps, dt)
-        acc = jax.lax.scan(lambda a, s: (observer.update(a, s), None), observer.init(), samples)[0]
-        result = observer.finalize(acc, n_steps, jnp.where(failed, FLAG_STEP_FAILURE, 0))
+        acc = jax.lax.scan(lambda a, ks: (_observed(observer, a, ks[1], ks[0], n_observed), None),
+                           observer.init(), (jnp.arange(n_steps), samples))[0]
+        result = observer.finalize(acc, n_steps if n_observed is None else n_observed,
+                                   jnp.where(failed, FLAG_STEP_FAILURE, 0))
     else:
         raise TypeError(f"unknown solver {solver!r}: use jaxsusp.solvers.RK4, Rosenbrock or Adaptive")
     if not record:
@@ -136,7 +140,16 @@ def rollout(plant: PlantParams, controller: Controller, road: Road | RoadTable, 
     return result, Trajectory(dt * jnp.arange(1, n_steps + 1), xs, samples)
 
 
-def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record, block, jac=None):
+def _observed(observer, acc, s, k, n_observed):
+    """``acc`` with sample ``s`` (the (k+1)-th) folded in, unless it lies past ``n_observed``."""
+    new = observer.update(acc, s)
+    if n_observed is None:
+        return new
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(k < n_observed, a, b), new, acc)
+
+
+def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record, block, jac=None,
+                     n_observed=None):
     """Scan over sample intervals, ``solver.substeps`` fixed steps each (RK4 or ROS2).  The
     road velocity at a step's end is carried into the next step (it is the next step's start),
     and within an interval the sinusoids' phasors are rotated by half steps
@@ -179,7 +192,7 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
 
             x, w, _ = jax.lax.fori_loop(0, substeps, body, (x, w, Phasors.at(road, t0)), **unroll)
             s = sample(x, t0 + dt)
-        return (k + 1, x, w, observer.update(acc, s)), ((x, s) if record else None)
+        return (k + 1, x, w, _observed(observer, acc, s, k, n_observed)), ((x, s) if record else None)
 
     # The sample index rides in the carry (no length-n array of indices: a long horizon
     # costs time, not memory).

@@ -191,24 +191,21 @@ def simulate_scenarios(sset: ScenarioSet, K, eps=1.0, dt: float = DEFAULT_DT,
                        stiff: str = "implicit") -> Metrics:
     """Metrics of N gain sets ``K`` (N, 2, 6) on every scenario: arrays of shape (S, N).
 
-    Scenarios with the same horizon run in one batched call, road and plant paired along the
-    scenario axis; every horizon's call is dispatched before any is collected.  ``eps`` as in
-    :func:`jaxsusp.simulate.simulate_batch`.
+    All scenarios run in one batched call, road and plant paired along the scenario axis,
+    each observed over its own horizon (the call runs to the longest: measured on the train
+    set, one call per horizon cost twice the compilations and each call's loop overhead);
+    ``eps`` as in :func:`jaxsusp.simulate.simulate_batch`.
     """
-    from .simulate import dispatch_batch
+    from .simulate import simulate_batch
 
-    K = np.asarray(K, float)
-    out = [np.array(v) for v in flagged_metrics((len(sset), K.shape[0]), 0)]
-    started = [(idx, dispatch_batch(plants, K, roads, d, dt, paired=True, stiff=stiff, eps=eps))
-               for d, idx, plants, roads in _horizon_batches(sset)]
-    for idx, collect in started:
-        for f, arr in zip(out, collect()):
-            f[idx] = np.asarray(arr)
-    return Metrics(*out)
+    plants, roads, durations = _stacked(sset)
+    return simulate_batch(plants, np.asarray(K, float), roads, durations, dt, paired=True, stiff=stiff, eps=eps)
 
 
 @functools.lru_cache(maxsize=8)
-def _horizon_batches(sset: ScenarioSet):
-    """``sset.by_duration()``, built once per set: a search simulates the same set every
-    generation, and the same stacked roads let the simulator reuse their tables."""
-    return sset.by_duration()
+def _stacked(sset: ScenarioSet):
+    """(plants, roads, horizons [s]) of a set stacked along its scenario axis, built once per
+    set: a search simulates the same set every generation, and the same stacked roads let
+    the simulator reuse their tables."""
+    return (stack_params([s.params() for s in sset]), stack_roads([s.road.build() for s in sset]),
+            tuple(s.duration for s in sset))

@@ -163,22 +163,24 @@ STATIC_GROUP = 256
 @partial(jax.jit, static_argnames=("n_steps", "dt", "static_route", "road_batched",
                                    "plant_batched", "paired"))
 def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batched,
-               plant_batched, paired) -> Metrics:
+               plant_batched, paired, n_observed=None) -> Metrics:
     """vmap of :func:`rollout` over gains (and roads, plants), with the solver of
     ``static_route`` (a :func:`_route` code); ``"rk4"`` or ``"ros2"``: that method with a
     traced ``substeps``, so that a genetic algorithm's small groups with varying substep
     counts reuse one program per bucket size.  ``road``: a Road or its RoadTable.
+    ``n_observed`` (paired only): samples observed per scenario ``(S,)``.
     """
     observer = MetricsObserver(dt)
     traced = {"rk4": RK4, "ros2": Rosenbrock}
     solver = traced[static_route](substeps) if static_route in traced else _solver(static_route)
 
-    def one(p, K, eps, road):
-        return rollout(p, FuzzyPDC(K, eps), road, solver, observer, n_steps, dt)[0]
+    def one(p, K, eps, road, n_obs=None):
+        return rollout(p, FuzzyPDC(K, eps), road, solver, observer, n_steps, dt, n_observed=n_obs)[0]
 
+    if paired:  # scenario axis: the s-th plant drives on the s-th road, for its own horizon
+        fn = jax.vmap(one, in_axes=(None, 0, 0, None, None))
+        return jax.vmap(fn, in_axes=(0, None, None, 0, 0))(p, K, eps, road, n_observed)
     fn = jax.vmap(one, in_axes=(None, 0, 0, None))
-    if paired:  # scenario axis: the s-th plant drives on the s-th road
-        return jax.vmap(fn, in_axes=(0, None, None, 0))(p, K, eps, road)
     if road_batched:
         fn = jax.vmap(fn, in_axes=(None, None, None, 0))
     if plant_batched:
@@ -255,7 +257,7 @@ def dispatch_batch(
     p: PlantParams,
     K: Float[Array, "N 2 6"],
     road: Road,
-    duration: float = 5.0,
+    duration: float | Float[Array, " S"] = 5.0,
     dt: float = DEFAULT_DT,
     road_batched: bool = False,
     plant_batched: bool = False,
@@ -273,7 +275,8 @@ def dispatch_batch(
     (:func:`jaxsusp.roads.stack_roads`); with ``plant_batched`` the plant's carry P
     (:func:`jaxsusp.params.stack_params`).  The result's arrays have shape ``([P,] [R,] N)``
     as numpy; with ``paired`` the plant and road stacks share one scenario axis S (the s-th
-    plant on the s-th road) and the shape is ``(S, N)``.  One member that diverges is flagged in its own entry; the others are unaffected.
+    plant on the s-th road) and the shape is ``(S, N)``; ``duration`` may then be one horizon
+    [s] per scenario (all run to the longest, each observed over its own).  One member that diverges is flagged in its own entry; the others are unaffected.
     Members with non-finite gains (``FLAG_NONFINITE``) or an unstable unsaturated closed loop
     (``FLAG_UNSTABLE``) are not integrated: their metrics are NaN.  Members that need more
     than :data:`RK4_SUBSTEP_LIMIT` RK4 substeps take the fixed-step Rosenbrock path (bounded
@@ -288,11 +291,19 @@ def dispatch_batch(
     if stiff not in ("implicit", "adaptive", "flag"):
         raise InputError(f"stiff must be 'implicit', 'adaptive' or 'flag', got {stiff!r}")
     eps = np.broadcast_to(np.asarray(eps, dtype=float), K.shape[:1])
-    n = check_horizon(duration, dt)
+    durations = np.atleast_1d(np.asarray(duration, dtype=float))
+    if durations.ndim != 1 or (durations.size > 1 and not paired):
+        raise InputError("one duration per scenario needs paired=True (one number otherwise)")
+    horizons = np.array([check_horizon(float(d), dt) for d in durations])
+    n = int(horizons.max())
+    observed = None
     if paired:
         plant_batched = road_batched = True
         if _leading(p) != _leading(road):
             raise InputError(f"paired needs as many plants as roads, got {_leading(p)} and {_leading(road)}")
+        if durations.size not in (1, _leading(p)):
+            raise InputError(f"{durations.size} durations for {_leading(p)} scenarios")
+        observed = jnp.asarray(np.broadcast_to(horizons, (_leading(p),)))
     sub = batch_substeps(p, K, dt, plant_batched)
     lead = (_leading(p),) if plant_batched else ()
     lead += (_leading(road),) if road_batched and not paired else ()
@@ -312,7 +323,7 @@ def dispatch_batch(
         static = ("ros2" if r == _ROS2 else "rk4") if traced else int(r)
         steps = jnp.asarray(ROSENBROCK_SUBSTEPS if r == _ROS2 else max(r, 1))
         m = _run_gains(p, _shard(K[padded]), _shard(eps[padded]), road if r == _ADAPTIVE else table,
-                       n, float(dt), steps, static, road_batched, plant_batched, paired)
+                       n, float(dt), steps, static, road_batched, plant_batched, paired, observed)
         pending.append((idx, m))
 
     def collect() -> Metrics:

@@ -76,3 +76,18 @@ def test_paired_batch_on_tabulated_roads_matches_scipy(reference, gains):
             assert ref["success"]
             for key in ("rms_accel", "rms_zs", "rms_tyre_load"):
                 assert getattr(m, key)[s, j] == pytest.approx(ref[key], rel=1e-6), (s, name, key)
+
+
+def test_paired_scenarios_of_several_horizons_in_one_batch(gains):
+    """Scenarios of different horizons share one batch (run to the longest, each observed
+    over its own): each equals its own run at its own horizon."""
+    roads = [js.iso8608_road("B", speed=20.0, seed=2, n_components=50), js.bump_road(height=0.03, length=3.0, speed=6.0)]
+    plants = [js.plant_params(), js.plant_params(ms=370.0)]
+    durations = (1.5, 0.7)
+    m = js.simulate_batch(stack_params(plants), gains[:2], js.stack_roads(roads), durations, paired=True)
+    for s, (p, r, d) in enumerate(zip(plants, roads, durations)):
+        solo = js.simulate_batch(p, gains[:2], r, d)
+        for name in ("rms_accel", "wk_rms_accel", "max_force", "saturation_fraction", "peak_tyre_load"):
+            np.testing.assert_allclose(getattr(m, name)[s], getattr(solo, name), rtol=1e-12, atol=1e-15)
+    with pytest.raises(js.InputError):
+        js.simulate_batch(plants[0], gains[:2], roads[0], (1.0, 2.0))
