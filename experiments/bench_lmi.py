@@ -78,6 +78,10 @@ def compare_jax(pts, criterion: str = "logdet") -> dict:
     two = [(a, b) for a, b in both if a.criterion == b.criterion == criterion != "min_gamma"]
     d_obj = [_rel(_logdet_scaled(a, T), _logdet_scaled(b, T)) for a, b in two] \
         if criterion == "logdet" else []
+    # log det Q̃ is not bounded above on the stage-2 set (it grows by ln 10 per decade of the
+    # JAX box, along Q̃₀₀): which backend went further, not only how far apart they are
+    excess = [_logdet_scaled(a, T) - _logdet_scaled(b, T) for a, b in two] \
+        if criterion == "logdet" else []
     by = {}
     for a in rj:  # which rung delivered each JAX-backend design (its last stage)
         by[a.solver or a.status] = by.get(a.solver or a.status, 0) + 1
@@ -95,6 +99,8 @@ def compare_jax(pts, criterion: str = "logdet") -> dict:
         "stage2_rel_diff_max": max(d_obj, default=None),
         "stage2_rel_diff_median": float(np.median(d_obj)) if d_obj else None,
         "stage2_compared": len(d_obj),
+        "stage2_jax_minus_cvxpy_logdet_min": min(excess, default=None),
+        "stage2_jax_minus_cvxpy_logdet_median": float(np.median(excess)) if excess else None,
         "jax_rungs": by,
     }
 

@@ -104,6 +104,29 @@ def test_solve_many_verifies_or_falls_back(engines):
         assert v.ok and v.margin19 == s.verification.margin19
 
 
+def test_stage2_logdet_verifies_and_reaches_at_least_clarabels_value(engines):
+    """Stage 2 (max log det Q̃ under γ ≤ 1.1·γ*) by the JAX rung alone, from the stage-1
+    points: every answer passes the independent check, and its log det Q̃ is no lower than
+    that of Clarabel's answer to the same problem (same caps): a feasible point's value is a
+    lower bound on the maximum.  (The maximum itself is not attained: log det Q̃ grows without
+    bound along Q̃₀₀, and the JAX box |x_i| < 1e7 is what stops it; Clarabel stops earlier.)"""
+    from jaxsusp.synthesis import CRITERIA
+
+    J, C = engines
+    s1 = J.solve_many(J.problem(), [LMIPoint(*p) for p in POINTS], solver="jax")
+    assert all(s.verified for s in s1)
+    pts = [LMIPoint(*p, gamma_cap=1.1 * s.gamma_solver) for p, s in zip(POINTS, s1)]
+    s2 = J.solve_many(J.problem("logdet", CRITERIA["logdet"], gamma_cap=True), pts,
+                      solver="jax", start=s1)
+    ref = C.solve_many(C.problem("logdet", CRITERIA["logdet"], gamma_cap=True), pts)
+    T2 = 2.0 * np.sum(np.log(J.T))
+    for a, b, pt in zip(s2, ref, pts):
+        assert a.verified and a.solver == "JAX", a.notes
+        assert a.gamma_solver <= pt.gamma_cap * (1 + 1e-9)
+        if b.verified:
+            assert np.linalg.slogdet(a.Q)[1] - T2 >= np.linalg.slogdet(b.Q)[1] - T2 - 1e-6
+
+
 def test_gamma_cap_below_the_optimum_is_not_verified(engines, stage1):
     """A cap under γ* leaves no feasible point: the JAX rung alone must not report one."""
     J, C = engines
