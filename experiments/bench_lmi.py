@@ -105,6 +105,30 @@ def compare_jax(pts, criterion: str = "logdet") -> dict:
     }
 
 
+def box_sweep(pt=(0.3, 1e-4), boxes=(1e6, 1e7, 1e8), delta: float = 0.1) -> list[dict]:
+    """Stage 2 (log det) at one point by the JAX rung alone for several boxes |x_i| < box.
+
+    Shows whether the box binds: if log det Q̃ grows by ln 10 per decade of the box, the
+    stage-2 problem has no maximum and the box decides the answer.  Each box compiles anew.
+    """
+    from jaxsusp.lmi import LMIEngine, LMIPoint
+    from jaxsusp.lmi_ipm import IPMOptions, JaxBackend
+    from jaxsusp.synthesis import CRITERIA
+
+    out = []
+    for box in boxes:
+        E = LMIEngine(backend=JaxBackend(IPMOptions(box=box)))
+        s1 = E.solve_many(E.problem(), [LMIPoint(*pt)], solver="jax")[0]
+        s2 = E.solve_many(E.problem("logdet", CRITERIA["logdet"], gamma_cap=True),
+                          [LMIPoint(*pt, gamma_cap=(1 + delta) * s1.gamma_solver)],
+                          solver="jax", start=[s1])[0]
+        Qt = None if s2.Q is None else s2.Q / np.outer(E.T, E.T)
+        out.append({"box": box, "verified": s2.verified,
+                    "logdet_Qt": None if Qt is None else float(np.linalg.slogdet(Qt)[1]),
+                    "max_eig_Qt": None if Qt is None else float(np.linalg.eigvalsh(Qt)[-1])})
+    return out
+
+
 def _init():
     global _P
     from jaxsusp.synthesis import DesignProblem
@@ -169,7 +193,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results/bench_lmi.json")
     ap.add_argument("--only-jax", action="store_true",
                     help="skip the rebuild/param/pool/many rows (the JAX comparison only)")
+    ap.add_argument("--box-sweep", action="store_true",
+                    help="only: stage 2 at (0.3, 1e-4) by the JAX rung for boxes 1e6, 1e7, 1e8")
     args = ap.parse_args(argv)
+    if args.box_sweep:
+        rows = box_sweep()
+        for r in rows:
+            print(json.dumps(r) if args.json else
+                  f"box {r['box']:.0e}: verified {r['verified']}, log det Q~ {r['logdet_Qt']}, "
+                  f"largest eigenvalue of Q~ {r['max_eig_Qt']}")
+        return 0
     n_rebuild, n = (2, 8) if args.quick else (20, 120)
     workers = len(os.sched_getaffinity(0))
     rows = []
