@@ -13,12 +13,15 @@ parameter assignments every member then runs the same fixed-shape iteration:
   duality-gap bound m/t (m = Σ block sizes + 2n) is below ``tol·(1 + |f₀|)``.  The box
   (1e7, scaled coordinates) is there because the min-γ set is unbounded in (Q, Y), where
   Newton would otherwise drift without end; on a flat optimum it moves γ* by < 1e-3 from
-  Clarabel's (measured: at most 8.7e-4 relative on 200 points).
+  Clarabel's (measured: at most 8.7e-4 relative on 200 points).  The stage-2 log det Q̃ has
+  no maximum at all (it grows by ln 10 per decade of the box, along Q̃₀₀): there the box
+  decides the answer (``experiments/bench_lmi.py --box-sweep``).
 * stage 2 may start from a given strictly feasible point (the verified stage-1 design):
   phase 1 then ends at its first step.
 
 Newton steps by Cholesky: with F_k = L Lᵀ and W_ki = L⁻¹ F_ki L⁻ᵀ the gradient is −tr W_ki
-and the Hessian Σ_k ⟨W_ki, W_kj⟩.  The step length is the best of a fixed set of candidates
+and the Hessian Σ_k ⟨W_ki, W_kj⟩, each block over only the coordinates it depends on
+(:func:`jaxsusp.lmi_terms.split_blocks`).  The step length is the best of a fixed set of candidates
 and the damped 1/(1 + λ) (λ the Newton decrement, always feasible for a self-concordant
 barrier), judged by the exact change of the barrier function from Cholesky factors of
 I + α·Σ d_i W_ki, so that every member does the same work per iteration.  A member whose
@@ -39,6 +42,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .lmi_affine import AffineSDP, Unsupported, extract
+from .lmi_terms import (ALPHAS, blocks_at, chol, gershgorin, is_pd, logdet_terms, newton_step,
+                        phi_change, split_blocks, support)
 from .lmi_backends import Answer, Attempt, CvxpyBackend, TryOutcome
 
 RUNNING, OPTIMAL, INFEASIBLE, FAILED = 0, 1, 2, 3
@@ -68,7 +73,8 @@ class IPMOptions:
     max_iter: int = 300  #: Newton steps per phase
     box1: float = 1e4  #: phase 1's box |x_i| < box1 (any interior point will do)
     #: phase 2's box |x_i| < box (scaled coordinates); Clarabel's stage-1 Q̃ reached 1.8e7 at
-    #: (0.05, 1e-7) on a flat optimum, its stage-2 Q̃ at most 2e6 on the points tried
+    #: (0.05, 1e-7) on a flat optimum, its stage-2 Q̃ up to 4.2e7 on the search's range (where
+    #: the log det has no maximum and each solver stops somewhere)
     box: float = 1e7
     #: for a linear f₀ the first t gives a gap bound m/t of at most this·(1 + |f₀(z₀)|).  Stage 1
     #: on 32 points of the search's range, Newton steps (median/max): 0.01 → 108/124, 0.1 → 88/95,
@@ -79,84 +85,6 @@ class IPMOptions:
 
 # ---------------------------------------------------------------------------------------------
 # One member (vmapped by the caller)
-
-
-def _chol(M):
-    """Lower Cholesky factor of a stack (..., s, s); a non-PD member fails :func:`_pd`."""
-    return jnp.linalg.cholesky(M)
-
-
-def _pd(L):
-    """Whether the factor is that of a PD matrix (per stack member, over the last two axes)."""
-    d = jnp.diagonal(L, axis1=-2, axis2=-1)
-    return jnp.all(jnp.isfinite(d) & (d > 0), axis=-1)
-
-
-def _tril_inv(L):
-    """L⁻¹ of a lower-triangular stack (..., s, s)."""
-    eye = jnp.broadcast_to(jnp.eye(L.shape[-1]), L.shape)
-    return jax.scipy.linalg.solve_triangular(L, eye, lower=True)
-
-
-def _blocks_at(Fs, sup, x):
-    """Value of every block group at x: [(k, s, s)] from Fs [(k, n_g+1, s, s)], where group g
-    depends on the coordinates x[sup[g]] only."""
-    return [F[:, 0] + jnp.einsum("i,kiab->kab", x[np.asarray(i)], F[:, 1:])
-            for F, i in zip(Fs, sup)]
-
-
-def _logdet_terms(Fs, sup, x):
-    """−Σ_k log det F_k(x): value, gradient (n,), Hessian (n, n), PD flag and the W_ki.
-
-    W_ki = L⁻¹ F_ki L⁻ᵀ (k, n_g, s, s) per group, over the group's own coordinates sup[g]
-    (the line search reuses them); each group's share of g and H is added at those.
-    """
-    n = x.shape[0]
-    val, g, H, ok, Ws = 0.0, jnp.zeros(n), jnp.zeros((n, n)), True, []
-    for F, i, M in zip(Fs, sup, _blocks_at(Fs, sup, x)):
-        i = np.asarray(i)
-        L = _chol(M)
-        ok = ok & jnp.all(_pd(L))
-        Li = _tril_inv(L)
-        W = jnp.einsum("kab,kibc,kdc->kiad", Li, F[:, 1:], Li)
-        V = W.reshape(W.shape[0], len(i), -1)
-        val = val - 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)))
-        g = g.at[i].add(-jnp.einsum("kiaa->i", W))
-        H = H.at[i[:, None], i[None, :]].add(jnp.einsum("kia,kja->ij", V, V))
-        Ws.append(W)
-    return val, g, H, ok, Ws
-
-
-def _newton_step(H, gr):
-    """−H⁻¹g by Cholesky of the Jacobi-scaled D·H·D (D = diag(H)^-½) plus a 1e-12 ridge.
-
-    Scaled, because the diagonal of H spans many decades here (Q̃ entries up to 1e7, γ² near
-    1e2): a ridge relative to the largest entry swamped the small-curvature directions and left
-    phase 1 of stage 2 creeping (s down by 0.2 per full Newton step, 300 steps, no answer).
-    """
-    dg = jnp.diagonal(H)
-    d = 1.0 / jnp.sqrt(jnp.where(dg > 0, dg, 1.0))
-    Hs = d[:, None] * H * d[None, :] + 1e-12 * jnp.eye(H.shape[0])
-    dr = d if gr.ndim == 1 else d[:, None]  # gr (n,) or (n, k): k right-hand sides
-    return -dr * jax.scipy.linalg.cho_solve((_chol(Hs), True), dr * gr)
-
-
-#: Step lengths tried along each Newton direction, besides the damped 1/(1 + λ).  The damped
-#: step alone stays feasible but needed 300 to 500 steps per solve; the best of these (by the
-#: exact change of t·f₀ + barrier, from Cholesky factors of I + αD) cuts that several-fold.
-_ALPHAS = (1.0, 0.8, 0.6, 0.4, 0.25, 0.12, 0.05)
-
-
-def _phi_change(Ws, sup, d, alphas):
-    """−Σ_k log det(I + α·D_k), D_k = Σ_i d_i W_ki, for each α (na,): +inf where not PD."""
-    out = jnp.zeros(alphas.shape)
-    for W, i in zip(Ws, sup):
-        D = jnp.einsum("i,kiab->kab", d[np.asarray(i)], W)
-        M = jnp.eye(D.shape[-1]) + alphas[:, None, None, None] * D[None]
-        L = _chol(M)
-        ld = 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diagonal(L, axis1=-2, axis2=-1))), axis=(-2, -1))
-        out = out + jnp.where(jnp.all(_pd(L), axis=-1), -ld, jnp.inf)
-    return out
 
 
 def _barrier(Fs, sup, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
@@ -175,7 +103,7 @@ def _barrier(Fs, sup, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
 
     def parts(z):
         """((f₀, ∇f₀, ∇²f₀, W of G), (∇, ∇², all blocks PD, W of the blocks)) at z."""
-        _, g, H, ok, Ws = _logdet_terms(Fs, sup, z)
+        _, g, H, ok, Ws = logdet_terms(Fs, sup, z)
         if True:
             u, v = _room(z)
             g = g + box * (1.0 / u - 1.0 / v)
@@ -184,13 +112,13 @@ def _barrier(Fs, sup, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
         if G is None:
             f = (c[1:] @ z + c[0], c[1:], jnp.zeros_like(H), None)
         else:
-            gv, gg, gH, gok, gW = _logdet_terms([G[0][None]], [G[1]], z)
+            gv, gg, gH, gok, gW = logdet_terms([G[0][None]], [G[1]], z)
             f, ok = (gv, gg, gH, gW), ok & gok
         return f, (g, H, ok, Ws)
 
     def change(z, d, t, fpart, Ws, alphas):
         """Exact change of t·f₀ + barrier along z + α·d for each α (+inf outside)."""
-        out = _phi_change(Ws, sup, d, alphas)
+        out = phi_change(Ws, sup, d, alphas)
         if True:
             u, v = (r[None] for r in _room(z))
             a = alphas[:, None] * d[None] * box[None]
@@ -199,11 +127,11 @@ def _barrier(Fs, sup, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
                                                axis=1), jnp.inf)
         if G is None:
             return out + t * alphas * (c[1:] @ d)
-        return out + t * _phi_change(fpart[3], [G[1]], d, alphas)
+        return out + t * phi_change(fpart[3], [G[1]], d, alphas)
 
     (fv, fg, fH, _), (bg, bH, _, _) = parts(z0)
     # t₀ minimising the Newton decrement of t·f₀ + barrier at z0 (Boyd & Vandenberghe 11.3.1)
-    a, b = _newton_step(bH, fg), _newton_step(bH, bg)
+    a, b = newton_step(bH, fg), newton_step(bH, bg)
     t0 = jnp.clip(-(fg @ b) / jnp.minimum(fg @ a, -1e-300), 1e-6, 1e6)
     t0 = jnp.where(jnp.isfinite(t0), t0, 1.0)
     # ... but, for a linear f₀, no smaller than a start gap m/t₀ of t0_gap·(1 + |f₀|): at the
@@ -221,10 +149,10 @@ def _barrier(Fs, sup, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
         fpart, (bg, bH, ok, Ws) = parts(z)
         fv, fg, fH = fpart[:3]
         if G is None:  # H does not depend on t: one factorisation for both t (d = t·a + b)
-            ab = _newton_step(bH, jnp.stack([fg, bg], 1))
+            ab = newton_step(bH, jnp.stack([fg, bg], 1))
             step = lambda t: t * ab[:, 0] + ab[:, 1]  # noqa: E731
         else:
-            step = lambda t: _newton_step(t * fH + bH, t * fg + bg)  # noqa: E731
+            step = lambda t: newton_step(t * fH + bH, t * fg + bg)  # noqa: E731
         d = step(t)
         gap = m / t
         dec2 = -(t * fg + bg) @ d
@@ -239,7 +167,7 @@ def _barrier(Fs, sup, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
         gr = t * fg + bg
         d = step(t)
         lam = jnp.sqrt(jnp.maximum(-gr @ d, 0.0))
-        alphas = jnp.append(jnp.array(_ALPHAS), 1.0 / (1.0 + lam))
+        alphas = jnp.append(jnp.array(ALPHAS), 1.0 / (1.0 + lam))
         dphi = change(z, d, t, fpart, Ws, alphas)
         alpha = alphas[jnp.argmin(jnp.where(jnp.isfinite(dphi), dphi, jnp.inf))]
         finite = ok & jnp.isfinite(lam) & jnp.all(jnp.isfinite(d)) & jnp.isfinite(fv)
@@ -262,12 +190,6 @@ def _barrier(Fs, sup, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
     return z, jnp.where(status == RUNNING, FAILED, status), it, parts(z)[0][0]
 
 
-def _gershgorin(M):
-    """A lower bound on each eigenvalue of a symmetric stack (k, s, s): min_i M_ii − Σ|M_ij|."""
-    d = jnp.diagonal(M, axis1=-2, axis2=-1)
-    return jnp.min(2.0 * d - jnp.sum(jnp.abs(M), axis=-1), axis=-1)
-
-
 def _solve(groups, sup, c, G, phat, start, m: int, opts: IPMOptions):
     """Phase 1, then phase 2, for one member from its p̂ (P+1,).
 
@@ -287,11 +209,11 @@ def _solve(groups, sup, c, G, phat, start, m: int, opts: IPMOptions):
     Fa = [jnp.concatenate([F, jnp.broadcast_to(jnp.eye(F.shape[-1]), (F.shape[0], 1)
                                                + F.shape[-2:])], 1) for F in Fs]
     sup_a = tuple(tuple(i) + (n,) for i in sup)
-    s0 = 1.0 + jnp.maximum(0.0, -jnp.min(jnp.array([jnp.min(_gershgorin(F[:, 0])) for F in Fs])))
+    s0 = 1.0 + jnp.maximum(0.0, -jnp.min(jnp.array([jnp.min(gershgorin(F[:, 0])) for F in Fs])))
     e_s = jnp.zeros(n + 2).at[-1].set(1.0)
     xs = jnp.where(jnp.isfinite(start), start, 0.0)
     use = (jnp.all(jnp.isfinite(start)) & jnp.all(jnp.abs(xs) < opts.box)
-           & jnp.all(jnp.array([jnp.all(_pd(_chol(M))) for M in _blocks_at(Fs, sup, xs)])))
+           & jnp.all(jnp.array([jnp.all(is_pd(chol(M))) for M in blocks_at(Fs, sup, xs)])))
     z0 = jnp.where(use, jnp.append(xs, -1e-300), jnp.append(jnp.zeros(n), s0))
     z1, st1, it1, _ = _barrier(Fa, sup_a, e_s, None, m + 2 * n, z0, opts, True,
                                jnp.where(use, opts.box, opts.box1))
@@ -310,28 +232,6 @@ def _solve_batch(groups, c, G, phat, start, sup, sup_G, m: int, opts: IPMOptions
     """:func:`_solve` vmapped over the rows of p̂ (B, P+1) and start (B, n); float64."""
     GG = None if G is None else (G, sup_G)
     return jax.vmap(lambda p, z: _solve(groups, sup, c, GG, p, z, m, opts))(phat, start)
-
-
-def _support(C) -> tuple:
-    """The coordinates i a coefficient tensor (…, P+1, n+1, s, s) depends on (C[…, i+1] ≠ 0)."""
-    T = np.moveaxis(np.asarray(C), -3, 0)[1:]  # (n, …)
-    return tuple(int(i) for i in np.flatnonzero(np.any(T.reshape(len(T), -1) != 0, axis=1)))
-
-
-def split_blocks(groups: dict, n: int) -> tuple[list, tuple]:
-    """Each block of size > 1 on its own, over the coordinates it depends on; 1×1 blocks stay
-    one group over all n.  Returns (tensors (k, P+1, n_g+1, s, s), coordinates per group).
-
-    Why: the W and Hessian of a block cost n_g·s³ and n_g²·s²; stage 1's blocks depend on 29,
-    29, 27, 27 and 21 of the 35 coordinates (the (19) of one vertex has not the other's Ỹ).
-    """
-    out, sup = [], []
-    for s, C in groups.items():
-        for Cb in ([C] if s == 1 else [C[k:k + 1] for k in range(C.shape[0])]):
-            i = tuple(range(n)) if s == 1 else _support(Cb)
-            out.append(np.concatenate([Cb[:, :, :1], Cb[:, :, 1:][:, :, list(i)]], 2))
-            sup.append(i)
-    return out, tuple(sup)
 
 
 #: Rows per jitted call.  A stage-1 batch of 128 on this 2-core CPU never returned (every
@@ -361,7 +261,7 @@ class BatchedSDP:
     def __init__(self, sdp: AffineSDP, opts: IPMOptions = IPMOptions()):
         self.sdp, self.opts = sdp, opts
         groups, self._sup = split_blocks(sdp.groups, sdp.n)
-        self._sup_G = None if sdp.G is None else _support(sdp.G)
+        self._sup_G = None if sdp.G is None else support(sdp.G)
         with jax.enable_x64(True):
             self._groups = [jnp.asarray(C) for C in groups]
             self._c = jnp.asarray(sdp.c)
