@@ -86,6 +86,7 @@ def compare_jax(pts, criterion: str = "logdet") -> dict:
     for a in rj:  # which rung delivered each JAX-backend design (its last stage)
         by[a.solver or a.status] = by.get(a.solver or a.status, 0) + 1
     n_ok_j, n_ok_c = sum(a.verified for a in rj), sum(b.verified for b in rc)
+    t_verify = _verify_cost(J.engine, [a for a in rj if a.verified])
     return {
         "criterion": criterion, "designs": len(pts),
         "jax_verified": n_ok_j, "cvxpy_verified": n_ok_c,
@@ -102,7 +103,26 @@ def compare_jax(pts, criterion: str = "logdet") -> dict:
         "stage2_jax_minus_cvxpy_logdet_min": min(excess, default=None),
         "stage2_jax_minus_cvxpy_logdet_median": float(np.median(excess)) if excess else None,
         "jax_rungs": by,
+        "verify_ms_per_certificate": t_verify,
     }
+
+
+def _verify_cost(E, results) -> dict:
+    """ms per certificate of the engine's stacked check of these designs, with and without
+    the H∞ sweep (a two-stage design is checked twice)."""
+    from jaxsusp.lmi import LMIPoint
+
+    if not results:
+        return {}
+    cands = [dict(Q=r.Q, K=r.K, mu=r.mu, gamma=r.gamma) for r in results]
+    pts = [LMIPoint(r.eps, r.rho) for r in results]
+    out = {}
+    for hinf in (True, False):
+        t = time.perf_counter()
+        E.verify_many(cands, pts, check_hinf=hinf)
+        out["with_hinf" if hinf else "without_hinf"] = round(
+            (time.perf_counter() - t) / len(cands) * 1e3, 3)
+    return out
 
 
 def box_sweep(pt=(0.3, 1e-4), boxes=(1e6, 1e7, 1e8), delta: float = 0.1) -> list[dict]:
