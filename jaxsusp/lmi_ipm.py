@@ -236,7 +236,8 @@ def _solve_batch(groups, c, G, phat, start, sup, sup_G, m: int, opts: IPMOptions
 
 #: Rows per jitted call.  A stage-1 batch of 128 on this 2-core CPU never returned (every
 #: XLA thread parked on a futex after 12 s of CPU, > 5 min), while batches of 32 ran in
-#: 0.75 s (23.5 ms a point); larger batches are cut into chunks of this size.
+#: 0.75 s (23.5 ms a point); larger batches are cut into chunks of this size.  Chunks of 64
+#: do return, but were no cheaper per member and Newton step (189 against 175 µs, 64 points).
 CHUNK = 32
 
 
