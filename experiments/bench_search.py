@@ -47,6 +47,36 @@ def _substep_ratio(sims) -> float | None:
     return round(max(sub) / float(np.median(sub)), 2) if sub else None
 
 
+def _path_costs(setup, K, eps, size: int = 8, repeats: int = 2) -> dict:
+    """Seconds per member of each solver path among the last generation's designs, each
+    path timed alone on the scenario set (``size`` copies of one of its designs, best of
+    ``repeats`` after a compiling run), and the largest over the median member's, the median
+    taken over the generation's members."""
+    from jaxsusp.scenarios import simulate_scenarios
+
+    _, _, plants, _ = setup.scenario_set().by_duration()[-1]
+    paths = {}
+    for k, e in zip(K, eps):
+        name = next(iter(solver_histogram(plants, k[None], setup.dt, plant_batched=True, stiff=setup.stiff)))
+        paths.setdefault(name, (k, e, []))[2].append(1)
+    per = {}
+    for name, (k, e, members) in paths.items():
+        if not (name.startswith("rk4x") or name.startswith("ros2x")):
+            continue
+        best = float("inf")
+        for i in range(repeats + 1):
+            t = time.perf_counter()
+            simulate_scenarios(setup.scenario_set(), np.repeat(k[None], size, 0), eps=np.full(size, e),
+                               dt=setup.dt, stiff=setup.stiff)
+            if i:
+                best = min(best, time.perf_counter() - t)
+        per[name] = {"members": len(members), "seconds_per_member": round(best / size, 5)}
+    each = sorted(v["seconds_per_member"] for v in per.values() for _ in range(v["members"]))
+    median = float(np.median(each)) if each else float("nan")
+    return {"paths": per, "median_member_s": median,
+            "max_vs_median": round(max(each) / median, 2) if each else None}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--population", type=int, default=16)
@@ -60,7 +90,7 @@ def main() -> None:
     synth = ev.check_synth_options(dict(o.split("=", 1) for o in args.synth))
     cfg = SearchConfig(generations=args.generations, population=args.population, seed=0,
                        scenarios=args.scenarios, synth_options=synth)
-    sim_time, gen_times, sims = [0.0], [], []
+    sim_time, gen_times, sims, final = [0.0], [], [], []  # final: the last generation's designs
     compiling, compile_s = [False], [0.0]
 
     def on_event(event, duration, **_):  # JAX's compile events, counted during simulations
@@ -72,6 +102,7 @@ def main() -> None:
 
     def timed_sim(records, setup):  # wraps the batched simulation to split the time
         ok = [r["K"] for r in records if r["status"] == ev.OK]
+        final[:] = [setup, ok, [r["eps"] for r in records if r["status"] == ev.OK]]
         compile_s[0], compiling[0] = 0.0, True
         t = time.perf_counter()
         real_sim(records, setup)
@@ -96,6 +127,7 @@ def main() -> None:
         res = run_search(cfg, None, pool=pool, progress=progress)
         total = time.perf_counter() - t0
     ev.simulate_records = real_sim
+    costs = _path_costs(*final) if final and final[1] else {}
     n = len(res.records)
     per_gen = args.population
     later = sum(gen_times[1:])
@@ -112,6 +144,7 @@ def main() -> None:
         "simulation_after_first_generation_s": round(sum(g["seconds"] for g in sims[1:]), 2),
         "simulations_per_generation": sims,
         "max_rk4_substeps_vs_median": _substep_ratio(sims),
+        "last_generation_member_costs": costs,
         "pool_start_s": round(pool_start, 2),
         "mean_solve_s": round(sum(solve) / len(solve), 3) if solve else None,
         "workers": pool.workers,
