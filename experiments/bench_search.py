@@ -27,16 +27,17 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import search.evaluate as ev  # noqa: E402
+from jaxsusp.scenarios import _stacked  # noqa: E402
 from jaxsusp.simulate import solver_histogram  # noqa: E402
 from search.executors import SolvePool  # noqa: E402
 from search.ga import SearchConfig, run_search  # noqa: E402
 
 
 def _histogram(setup, K) -> dict:
-    """Members per solver path on the set's longest horizon (its plants' stiffest step)."""
+    """Members per solver path on the set (its plants' stiffest step decides)."""
     if not K:
         return {}
-    _, _, plants, _ = setup.scenario_set().by_duration()[-1]
+    plants = _stacked(setup.scenario_set())[0]
     return solver_histogram(plants, np.stack(K), setup.dt, plant_batched=True, stiff=setup.stiff)
 
 
@@ -54,7 +55,7 @@ def _path_costs(setup, K, eps, size: int = 8, repeats: int = 2) -> dict:
     taken over the generation's members."""
     from jaxsusp.scenarios import simulate_scenarios
 
-    _, _, plants, _ = setup.scenario_set().by_duration()[-1]
+    plants = _stacked(setup.scenario_set())[0]
     paths = {}
     for k, e in zip(K, eps):
         name = next(iter(solver_histogram(plants, k[None], setup.dt, plant_batched=True, stiff=setup.stiff)))
