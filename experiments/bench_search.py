@@ -27,6 +27,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import search.evaluate as ev  # noqa: E402
+from jaxsusp.io import nan_to_none, write_json  # noqa: E402
 from jaxsusp.scenarios import _stacked  # noqa: E402
 from jaxsusp.simulate import solver_histogram  # noqa: E402
 from search.executors import SolvePool  # noqa: E402
@@ -73,7 +74,7 @@ def _path_costs(setup, K, eps, size: int = 8, repeats: int = 2) -> dict:
                 best = min(best, time.perf_counter() - t)
         per[name] = {"members": len(members), "seconds_per_member": round(best / size, 5)}
     each = sorted(v["seconds_per_member"] for v in per.values() for _ in range(v["members"]))
-    median = float(np.median(each)) if each else float("nan")
+    median = float(np.median(each)) if each else None
     return {"paths": per, "median_member_s": median,
             "max_vs_median": round(max(each) / median, 2) if each else None}
 
@@ -155,9 +156,9 @@ def main() -> None:
         "device": str(jax.devices()[0].platform), "n_devices": jax.local_device_count(),
         "machine": {"cpus": len(os.sched_getaffinity(0)), "python": platform.python_version()},
     }
-    print(json.dumps(out))
+    print(json.dumps(nan_to_none(out)))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+    write_json(args.out, out)
 
 
 if __name__ == "__main__":

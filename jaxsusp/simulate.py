@@ -13,7 +13,9 @@ module is the host-side scheduler around it:
 * a batch is split into groups of equal substep count, each group one ``jit(vmap(rollout))``
   call, padded to a bucket size so that a genetic algorithm's varying group sizes reuse
   compiled code, cut into chunks, and sharded over the local devices (on a CPU, one XLA host
-  device per core: see :func:`jaxsusp.configure`).
+  device per core: see :func:`jaxsusp.configure`);
+* every group reads the road off one :class:`~jaxsusp.rollout.RoadTable` per road and
+  horizon, computed once and kept across calls (the road is the same for every member).
 """
 
 from __future__ import annotations
