@@ -240,6 +240,7 @@ class LMIParameters:
         self.c = cp.Parameter(nonneg=True, name="c")  # (u_lim/ε)²/ρ_p, tightened
         self.g_cap = cp.Parameter(nonneg=True, name="g_cap")  # bound on γ²
         self.e = cp.Parameter(nonneg=True, name="e")  # force_region²/(ρ_p·T₅²), tightened
+        self.x1 = cp.Parameter(nonneg=True, name="x1")  # rattle²/(ρ_p·T₁²), tightened
         # K̃ = K·T and (1+ε)/2·K̃ as Parameters: a product of two Parameters with Q is not DPP.
         n = 2 if fixed_gains else 0
         self.Kt = [cp.Parameter((1, 6), name=f"K{i + 1}") for i in range(n)]
@@ -325,7 +326,9 @@ class LMIEngine:
         par, eps, rho = self.par, float(pt.eps), float(pt.rho)
         a = 0.5 * (1.0 + eps)
         vals = {par.a: a, par.b: (2.0 / (1.0 - eps)) ** 2,
-                par.c: (self.data.ulim / eps) ** 2 / rho * (1.0 - self.tighten)}
+                par.c: (self.data.ulim / eps) ** 2 / rho * (1.0 - self.tighten),
+                # used by criteria that bound the ellipsoid's travel (ignored by the others)
+                par.x1: float(self.plant.rattle) ** 2 / (rho * self.T[0] ** 2) * (1.0 - self.tighten)}
         if form.gamma_cap:
             if pt.gamma_cap is None:
                 raise InputError(f"formulation {form.key!r} needs a gamma cap")

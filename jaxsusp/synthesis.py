@@ -85,6 +85,19 @@ def _crit_logdet(E: LMIEngine):
     return cp.Maximize(cp.log_det(E.Q)), []
 
 
+def _crit_logdet_travel(E: LMIEngine):
+    """max log det Q with the ellipsoid's travel inside the rattle space, ρ_p·Q[0, 0] ≤ rattle².
+
+    Plain log det has no maximum: it grows without bound along Q[0, 0] (the suspension-travel
+    state x1), about ln 10 per decade of a box on the variables, so its answer is wherever the
+    solver stops (ellipsoid travel extents √(ρ_p·Q[0, 0]) of 0.3–250 m at 10 of the demo's
+    designs, against a rattle space of 0.08 m).  The bound makes
+    the optimum exist and means something: the invariant ellipsoid stays within the travel
+    the suspension has.
+    """
+    return cp.Maximize(cp.log_det(E.Q)), [E.Q[0, 0] <= E.par.x1]
+
+
 def _crit_weighted(E: LMIEngine, f_low: float = 1.0, f_high: float = 8.0):
     """min γ_w² of (19) for the plant augmented with the ride-band filter W(s) on z.
 
@@ -114,6 +127,7 @@ CRITERIA = {
     "effort": _crit_effort,
     "margin": _crit_margin,
     "logdet": _crit_logdet,
+    "logdet_travel": _crit_logdet_travel,
     "weighted": _crit_weighted,
 }
 

@@ -12,6 +12,7 @@ import pytest
 
 from jaxsusp.controllers import PRESETS, load_gains
 from jaxsusp.errors import InputError, SolverError
+from jaxsusp.params import plant_params
 from jaxsusp.lmi import LMIEngine, LMIPoint, Status
 from jaxsusp.projection import Projector
 from jaxsusp.synthesis import (CRITERIA, DEFAULT_SCALING, CertifyProblem, DesignProblem,
@@ -183,6 +184,22 @@ def test_stage2_criteria_verified_independently(dp, paper_logdet, criterion):
         def effort(x):
             return max((x.K[i] @ x.Q @ x.K[i]).item() for i in range(2))
         assert effort(r) <= effort(ref) * (1 + 1e-4)
+
+
+def test_logdet_grows_along_travel_and_the_travel_bound_caps_it(dp):
+    """Plain log det has no maximum: its answer's ellipsoid reaches metres of suspension
+    travel.  logdet_travel caps the travel at the rattle space (ρ_p·Q₁₁ ≤ rattle², SI, checked
+    on the returned Q) and is certified by the suite's own checks within the same γ budget."""
+    eps, rho, delta = 0.13, 0.0908, 0.64
+    plain = dp.design(eps, rho, delta=delta)
+    capped = dp.design(eps, rho, criterion="logdet_travel", delta=delta)
+    rattle = plant_params().rattle
+    assert np.sqrt(rho * plain.Q[0, 0]) > 10 * rattle
+    check_independently(capped)
+    assert capped.criterion == "logdet_travel"
+    assert capped.gamma <= (1 + delta) * capped.gamma_star * (1 + 1e-6)
+    assert rho * capped.Q[0, 0] <= rattle**2 * (1 + 1e-6)
+    assert rho * capped.Q[0, 0] >= 0.99 * rattle**2  # the bound is what stops log det
 
 
 @pytest.mark.parametrize("eps,rho", [(0.0, 1e-5), (1.0, 1e-5), (-0.1, 1), (0.5, 0.0), (0.5, -1),
