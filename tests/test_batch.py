@@ -91,3 +91,21 @@ def test_paired_scenarios_of_several_horizons_in_one_batch(gains):
             np.testing.assert_allclose(getattr(m, name)[s], getattr(solo, name), rtol=1e-12, atol=1e-15)
     with pytest.raises(js.InputError):
         js.simulate_batch(plants[0], gains[:2], roads[0], (1.0, 2.0))
+
+
+def test_bad_members_stay_in_their_rows_of_a_scenario_batch(plant, gains):
+    """Non-finite and unstable gain sets in a paired batch of two horizons: flagged on every
+    scenario, NaN metrics, and the good members equal to a batch without them."""
+    nan = gains[0].copy()
+    nan[1, 2] = np.inf
+    unstable = gains[0].copy()
+    unstable[:, 4] = 2.0
+    batch = np.concatenate([gains[:1], nan[None], unstable[None], gains[1:2]])
+    plants = stack_params([plant, js.plant_params(ms=240.0)])
+    roads = js.stack_roads([js.paper_road(), js.iso8608_road("A", 25.0, seed=3, n_components=30)])
+    m = js.simulate_batch(plants, batch, roads, (0.8, 0.4), paired=True)
+    clean = js.simulate_batch(plants, gains[:2], roads, (0.8, 0.4), paired=True)
+    assert m.valid.tolist() == [[True, False, False, True]] * 2
+    assert np.all(m.flags[:, 1] == FLAG_NONFINITE) and np.all(m.flags[:, 2] == FLAG_UNSTABLE)
+    assert np.all(np.isnan(m.rms_accel[:, 1:3]))
+    np.testing.assert_allclose(m.rms_accel[:, [0, 3]], clean.rms_accel, rtol=1e-12)
