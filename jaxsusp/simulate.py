@@ -44,7 +44,7 @@ from .rollout import RoadTable, Trajectory, road_table, rollout
 from .solvers import RK4, Adaptive, Rosenbrock
 from .stepsize import LADDER, substeps_for
 
-__all__ = ["simulate", "simulate_batch", "dispatch_batch", "substeps_of", "solver_histogram", "Trajectory"]
+__all__ = ["simulate", "simulate_batch", "substeps_of", "solver_histogram", "Trajectory"]
 
 #: RK4 substep counts above this go to the Rosenbrock path.  Measured (experiments/
 #: bench_sim.py, batches of 256 alike members, 5 s of road (25), 2 cores): per member, RK4 at
@@ -248,14 +248,7 @@ def _leading(tree) -> int | None:
     return leaves[0][0] if leaves and len(leaves[0]) else None
 
 
-def simulate_batch(p: PlantParams, K: Float[Array, "N 2 6"], road: Road, duration: float = 5.0,
-                   dt: float = DEFAULT_DT, **options) -> Metrics:
-    """Metrics of N PDC gain sets, optionally over R stacked roads and P stacked plants: see
-    :func:`dispatch_batch` (this is it, collected)."""
-    return dispatch_batch(p, K, road, duration, dt, **options)()
-
-
-def dispatch_batch(
+def simulate_batch(
     p: PlantParams,
     K: Float[Array, "N 2 6"],
     road: Road,
@@ -266,10 +259,8 @@ def dispatch_batch(
     stiff: str = "implicit",
     eps: Float[Array, " N"] | float = 1.0,
     paired: bool = False,
-):
-    """Start the simulation of N PDC gain sets (optionally over R stacked roads and P stacked
-    plants) and return a function that waits for it and returns its :class:`Metrics`; the
-    device works while the caller dispatches more (e.g. a scenario set's other horizons).
+) -> Metrics:
+    """Metrics of N PDC gain sets, optionally over R stacked roads and P stacked plants.
 
     ``K``: ``(N, 2, 6)``; ``eps``: the sector ε each set was designed at, ``(N,)`` or one
     number (1: unknown, so every saturated sample counts against ``cert_violation``).  With
@@ -327,14 +318,10 @@ def dispatch_batch(
         m = _run_gains(p, _shard(K[padded]), _shard(eps[padded]), road if r == _ADAPTIVE else table,
                        n, float(dt), steps, static, road_batched, plant_batched, paired, observed)
         pending.append((idx, m))
-
-    def collect() -> Metrics:
-        for idx, m in pending:
-            for field, arr in zip(out, m):
-                field[..., idx] = np.asarray(arr)[..., : idx.size]
-        return Metrics(*out)
-
-    return collect
+    for idx, m in pending:
+        for field, arr in zip(out, m):
+            field[..., idx] = np.asarray(arr)[..., : idx.size]
+    return Metrics(*out)
 
 
 def batch_substeps(p: PlantParams, K: np.ndarray, dt: float, plant_batched: bool = False) -> np.ndarray:
