@@ -198,6 +198,7 @@ class _Search:
     last: tuple | None = None  #: (point, loss, ride, grad, opt state)
     trust: float = 1.0
     moved: bool = True
+    margins: np.ndarray | None = None  #: the envelope's margins at ``cur`` (None: not known)
 
 
 def _checked_config(cfg: TuneConfig) -> tuple[float, float]:
@@ -245,7 +246,8 @@ def _try_step(s: _Search, opt, g, project, coords, p, cfg, eps, rho, plants, gua
     ``guard`` (an :class:`EnvelopeGuard` or None) refuses candidates that break the envelope."""
     updates, new_state = opt.update(g, s.state, s.cur.X)
     scale = s.trust
-    g_cur = None if guard is None else guard.margins(s.cur.K)
+    if guard is not None and s.margins is None:
+        s.margins = guard.margins(s.cur.K)
     for h in range(cfg.max_halvings + 1):
         Xt = jax.tree_util.tree_map(lambda x, u: x + scale * u, s.cur.X, updates)
         cert = project(Xt, coords, eps, rho, cfg.gamma_budget, _metric(new_state))
@@ -253,11 +255,12 @@ def _try_step(s: _Search, opt, g, project, coords, p, cfg, eps, rho, plants, gua
             Xn = coords.normalise(cert[0], cert[1])
             Kn = np.asarray(coords.gains(Xn))
             ok, gn, sn = accept(Kn, p, eps, rho, cfg.gamma_budget, cfg.dt, plants)
-            if ok and guard is not None and not guard.keeps(guard.margins(Kn), g_cur):
+            g_new = guard.margins(Kn) if ok and guard is not None else None
+            if g_new is not None and not guard.keeps(g_new, s.margins):
                 ok = False
                 res.envelope_refused += 1
             if ok:
-                s.cur, s.state = Point(Xn, Kn, gn, sn), new_state
+                s.cur, s.state, s.margins = Point(Xn, Kn, gn, sn), new_state, g_new
                 return True, h
         scale *= 0.5
     s.trust = scale  # start the next try where this one gave up
@@ -313,6 +316,7 @@ def tune(K0, cfg: TuneConfig, p: PlantParams | None = None, on_step=None,
         if s.last is not None and not loss <= s.last[1]:  # monotone descent: retract
             info.update(retracted=True, tried_loss=loss)
             s.cur, loss, ride, g, s.state = s.last
+            s.margins = None  # the retracted-to point's: recomputed when next needed
             info.update(loss=loss, rms=ride, gamma=s.cur.gamma, substeps=s.cur.sub, K=s.cur.K.tolist())
             s.trust *= 0.5
             res.retracted += 1
