@@ -81,7 +81,9 @@ def _crit_margin(E: LMIEngine):
 
 
 def _crit_logdet(E: LMIEngine):
-    """max log det Q: the largest invariant ellipsoid (the most room inside (23))."""
+    """max log det Q: a large invariant ellipsoid (room inside (23)).  The supremum is not
+    attained (log det grows along Q[0, 0] without bound: :func:`_crit_logdet_travel`), so the
+    answer is where the solver stops; it is certified all the same."""
     return cp.Maximize(cp.log_det(E.Q)), []
 
 
