@@ -40,6 +40,7 @@ from jaxsusp.lmi import blkdiag, phi19_expr  # noqa: E402
 from jaxsusp.params import plant_params, static_tyre_load  # noqa: E402
 from jaxsusp.scenarios import load_scenarios, simulate_scenarios  # noqa: E402
 from jaxsusp.tune_checkpoint import scenario_set_from_data  # noqa: E402
+from search.frontier import frontier  # noqa: E402
 
 CERTIFIED = ("ok", "constrained", "invalid")  #: record statuses with verified gains
 
@@ -84,12 +85,17 @@ def run_designs(path: Path, n: int) -> list[dict]:
     return [better[i] for i in idx] if better else []
 
 
-def frontier(wk: np.ndarray, g: np.ndarray, names: list[str]) -> dict:
-    """Best mean W_k under each constraint alone and under all; g (C, S, N), wk (N,)."""
-    ok = np.all(g <= 0, axis=1)  # (C, N)
-    out = {name: (float(np.min(wk[ok[c]])) if ok[c].any() else None) for c, name in enumerate(names)}
-    out["all"] = float(np.min(wk[ok.all(axis=0)])) if ok.all(axis=0).any() else None
-    out["none"] = float(np.min(wk)) if len(wk) else None
+def records(wk: np.ndarray, g: np.ndarray, names: list[str], sset) -> list[dict]:
+    """One record per design in :func:`search.frontier.frontier`'s form: the mean W_k, and per
+    constraint the worst margin over the scenarios (``g_<name>``) and where (``at_<name>``)."""
+    out = []
+    for j in range(len(wk)):
+        r = {"wk_rms_accel": float(wk[j]), "finite": bool(np.all(np.isfinite(g[:, :, j])))}
+        for c, name in enumerate(names):
+            key = name.replace(" ", "_")
+            s = int(np.nanargmax(g[c, :, j])) if np.any(np.isfinite(g[c, :, j])) else 0
+            r[f"g_{key}"], r[f"at_{key}"] = float(g[c, s, j]), sset.names[s]
+        out.append(r)
     return out
 
 
@@ -131,8 +137,10 @@ def main() -> None:
     g = envelope_margins(m, sset, env)
     wk = np.mean(np.asarray(m.wk_rms_accel), axis=0)
     families = sorted({lab[0] for lab in labels})  # 0: the run's log-det designs; c: γ_t ≤ c·γ_t,min
-    table = {f: frontier(wk[[i for i, lab in enumerate(labels) if lab[0] == f]],
-                         g[:, :, [i for i, lab in enumerate(labels) if lab[0] == f]], names) for f in families}
+    recs = records(wk, g, names, sset)
+    table = {f: {row["constraints"]: row["best"]
+                 for row in frontier([r for r, lab in zip(recs, labels) if lab[0] == f], names)["rows"]}
+             for f in families}
     designs = [{"tyre_cap_factor": lab[0] or None, "eps": lab[1], "rho": lab[2], "delta": lab[3], "tyre_gain_min": lab[4],
                 "wk_rms_accel": float(wk[i]), "fails": [nm for c, nm in enumerate(names) if np.any(g[c, :, i] > 0)]}
                for i, lab in enumerate(labels)]
