@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .metrics import DEFAULT_DT, Metrics, flagged_metrics
+from .metrics import DEFAULT_DT, Metrics
 from .params import PARAM_NAMES, plant_params, stack_params
 from .parsing import parse_number
 from .roads import RoadSpec, parse_road_spec, stack_roads
