@@ -14,6 +14,12 @@ Why these two settings:
 * On a CPU, one XLA device that uses every core ran this small-matrix loop about 4× slower
   than one host device per core with the batch sharded over them; the device count can only
   be chosen before JAX starts its backend.
+
+And one cache: compiled XLA programs are kept on disk (JAX's persistent compilation cache,
+by default in ``$XDG_CACHE_HOME/jaxsusp/xla``, ``JAXSUSP_COMPILATION_CACHE`` elsewhere or
+``off``), for this process and, through the environment, for the search's worker processes.
+Measured: the first batched JAX LMI design of a fresh process took 39.1 and 41.8 s without it
+(compiling the barrier method), 6.9 s with it filled; the answers are the same programs'.
 """
 
 from __future__ import annotations
@@ -25,6 +31,11 @@ import warnings
 from .errors import ConfigurationError
 
 _FLAG = "--xla_force_host_platform_device_count"
+#: Values of ``JAXSUSP_COMPILATION_CACHE`` (or of ``compilation_cache``) that turn the cache off.
+_OFF = ("", "0", "off", "none", "false", "no")
+#: Programs that compile faster than this [s] are not written (JAX's own default is 1 s; the
+#: simulator's per-path programs take 0.5–10 s, and reading one back costs milliseconds).
+_CACHE_MIN_COMPILE_S = 0.5
 
 
 def _backend_started() -> bool:
@@ -39,12 +50,17 @@ def _backend_started() -> bool:
         return True
 
 
-def configure(x64: bool = True, host_devices: int | None = None) -> dict:
-    """Set float64 and the CPU host device count for this process; returns what is in force.
+def configure(x64: bool = True, host_devices: int | None = None,
+              compilation_cache: str | os.PathLike | None = None) -> dict:
+    """Set float64, the CPU host device count and the compilation cache for this process;
+    returns what is in force.
 
     ``host_devices``: XLA host devices on a CPU (default: ``JAXSUSP_HOST_DEVICES`` or the
     number of usable cores).  It only takes effect before JAX's backend starts (before the
     first array is created); afterwards a differing request warns and changes nothing.
+    ``compilation_cache``: a directory for compiled programs, or ``"off"`` (default:
+    ``JAXSUSP_COMPILATION_CACHE``, else :func:`default_cache_dir`).  A directory that cannot be
+    created leaves the cache off, with a warning: it only saves time.
     Idempotent.  On a GPU the device count is the GPUs' and this flag is inert.
     """
     if host_devices is None:
@@ -70,7 +86,36 @@ def configure(x64: bool = True, host_devices: int | None = None) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", bool(x64))
-    return {"x64": bool(jax.config.jax_enable_x64), "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    cache = _cache_dir(compilation_cache)
+    if cache is not None:
+        # The environment carries the setting into worker processes, which import JAX afresh.
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
+        os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(_CACHE_MIN_COMPILE_S)
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", _CACHE_MIN_COMPILE_S)
+    return {"x64": bool(jax.config.jax_enable_x64), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "compilation_cache": cache}
+
+
+def default_cache_dir() -> str:
+    """``$XDG_CACHE_HOME/jaxsusp/xla`` (``~/.cache/jaxsusp/xla`` without XDG_CACHE_HOME)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxsusp", "xla")
+
+
+def _cache_dir(request) -> str | None:
+    """The cache directory in force (created), or None when off or not creatable."""
+    if request is None:
+        request = os.environ.get("JAXSUSP_COMPILATION_CACHE", default_cache_dir())
+    if str(request).strip().lower() in _OFF:
+        return None
+    path = os.path.abspath(os.path.expanduser(str(request)))
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        warnings.warn(f"compilation cache {path} cannot be created ({e.strerror}): compiling afresh", stacklevel=3)
+        return None
+    return path
 
 
 def require_x64() -> None:

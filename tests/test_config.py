@@ -1,0 +1,73 @@
+"""The process settings of :func:`jaxsusp.configure`: the persistent compilation cache."""
+
+import json
+import os
+import subprocess
+import sys
+import warnings
+
+import pytest
+
+from jaxsusp.config import _cache_dir, default_cache_dir
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# One simulation whose compile takes well over the cache's threshold; prints its result's bits,
+# how many programs came from the cache, and what a child process of it has in force.
+_PROGRAM = r"""
+import json, subprocess, sys
+import jaxsusp as js
+info = js.configure()
+import jax
+import jax.monitoring
+hits = []
+jax.monitoring.register_event_listener(lambda name, **kw: hits.append(name) if name.endswith("cache_hits") else None)
+import numpy as np
+m = js.simulate_batch(js.plant_params(), js.load_gains("paper24")[None], js.paper_road(), 0.2)
+child = subprocess.run([sys.executable, "-c", "import jax; print(jax.config.jax_compilation_cache_dir)"],
+                       capture_output=True, text=True).stdout.strip()
+print(json.dumps({"cache": info["compilation_cache"], "rms": float(np.asarray(m.rms_accel)[0]).hex(),
+                  "hits": len(hits), "child": child}))
+"""
+
+
+def _run(cache) -> dict:
+    env = {**os.environ, "JAXSUSP_COMPILATION_CACHE": str(cache), "JAXSUSP_HOST_DEVICES": "1"}
+    for k in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
+        env.pop(k, None)
+    out = subprocess.run([sys.executable, "-c", _PROGRAM], capture_output=True, text=True, env=env,
+                         cwd=_ROOT, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_a_second_process_reads_its_programs_from_the_cache_and_gets_the_same_bits(tmp_path):
+    cache = tmp_path / "xla"
+    first = _run(cache)
+    assert first["cache"] == str(cache) and first["hits"] == 0
+    assert any(cache.iterdir()), "nothing was written to the cache"
+    assert first["child"] == str(cache), "worker processes would compile afresh"
+    second = _run(cache)
+    assert second["hits"] >= 1
+    assert second["rms"] == first["rms"]
+
+
+def test_off_leaves_the_cache_off_for_the_process_and_its_children(tmp_path):
+    off = _run("off")
+    assert off["cache"] is None and off["child"] in ("", "None")
+
+
+def test_a_cache_that_cannot_be_created_warns_and_stays_off(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert _cache_dir(blocker / "xla") is None
+    assert any("cannot be created" in str(w.message) for w in caught)
+
+
+def test_the_default_cache_follows_xdg_cache_home(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert default_cache_dir() == os.path.join(str(tmp_path), "jaxsusp", "xla")
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    assert default_cache_dir().startswith(os.path.expanduser("~"))
