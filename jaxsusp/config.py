@@ -18,6 +18,8 @@ Why these two settings:
 And one cache: compiled XLA programs are kept on disk (JAX's persistent compilation cache,
 by default in ``$XDG_CACHE_HOME/jaxsusp/xla``, ``JAXSUSP_COMPILATION_CACHE`` elsewhere or
 ``off``), for this process and, through the environment, for the search's worker processes.
+It is not bounded (a bound needs the ``filelock`` package, and without it JAX turns the cache
+off silently); deleting the directory is always safe.
 Measured: the first batched JAX LMI design of a fresh process took 39.1 and 41.8 s without it
 (compiling the barrier method), 6.9 s with it filled; the answers are the same programs'.
 """
@@ -33,9 +35,11 @@ from .errors import ConfigurationError
 _FLAG = "--xla_force_host_platform_device_count"
 #: Values of ``JAXSUSP_COMPILATION_CACHE`` (or of ``compilation_cache``) that turn the cache off.
 _OFF = ("", "0", "off", "none", "false", "no")
-#: Programs that compile faster than this [s] are not written (JAX's own default is 1 s; the
-#: simulator's per-path programs take 0.5–10 s, and reading one back costs milliseconds).
-_CACHE_MIN_COMPILE_S = 0.5
+#: Programs that compile faster than this [s] are not written.  JAX's default is 1 s; 0 keeps
+#: the small ones too, because they add up: the first train-set simulation of a process made
+#: 42 programs, 2 of them over 0.5 s, and took 4.3 s with those 2 cached, 2.5 s with all 42
+#: (320 kB; what remains is tracing).
+_CACHE_MIN_COMPILE_S = 0.0
 
 
 def _backend_started() -> bool:

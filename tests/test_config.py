@@ -12,22 +12,22 @@ from jaxsusp.config import _cache_dir, default_cache_dir
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# One simulation whose compile takes well over the cache's threshold; prints its result's bits,
-# how many programs came from the cache, and what a child process of it has in force.
+# One simulation; prints its result's bits, how many programs were read from the cache and how
+# many compiled afresh, and the cache a child process of it has in force.
 _PROGRAM = r"""
 import json, subprocess, sys
 import jaxsusp as js
 info = js.configure()
 import jax
 import jax.monitoring
-hits = []
-jax.monitoring.register_event_listener(lambda name, **kw: hits.append(name) if name.endswith("cache_hits") else None)
+events = []
+jax.monitoring.register_event_listener(lambda name, **kw: events.append(name.rsplit("/", 1)[-1]))
 import numpy as np
 m = js.simulate_batch(js.plant_params(), js.load_gains("paper24")[None], js.paper_road(), 0.2)
 child = subprocess.run([sys.executable, "-c", "import jax; print(jax.config.jax_compilation_cache_dir)"],
                        capture_output=True, text=True).stdout.strip()
 print(json.dumps({"cache": info["compilation_cache"], "rms": float(np.asarray(m.rms_accel)[0]).hex(),
-                  "hits": len(hits), "child": child}))
+                  "hits": events.count("cache_hits"), "misses": events.count("cache_misses"), "child": child}))
 """
 
 
@@ -44,11 +44,11 @@ def _run(cache) -> dict:
 def test_a_second_process_reads_its_programs_from_the_cache_and_gets_the_same_bits(tmp_path):
     cache = tmp_path / "xla"
     first = _run(cache)
-    assert first["cache"] == str(cache) and first["hits"] == 0
+    assert first["cache"] == str(cache) and first["misses"] >= 1
     assert any(cache.iterdir()), "nothing was written to the cache"
     assert first["child"] == str(cache), "worker processes would compile afresh"
     second = _run(cache)
-    assert second["hits"] >= 1
+    assert second["hits"] >= 1 and second["misses"] == 0
     assert second["rms"] == first["rms"]
 
 
