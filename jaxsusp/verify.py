@@ -14,7 +14,9 @@ is verified is exactly what a user runs.
   definite.  It is independent of the scaling the solver used.
 * :func:`hinf_norm` is a vectorised frequency sweep of |C(jωI − A)⁻¹B|, refined by zooming
   into the largest peaks.  A sweep is a LOWER bound on the H∞ norm: it can reject a
-  certificate (norm above γ), never prove one; the proof is (19) itself.
+  certificate (norm above γ), never prove one; the proof is (19) itself.  It is evaluated in
+  modal form (numpy eig of each loop), checked per loop against a direct solve at its peak,
+  and swept by direct solves wherever that form could be inaccurate (:func:`hinf_norms`).
 * The sector argument of (8) covers every saturation slope k ∈ [ε, 1] (ū = k·u), so the frozen
   closed loops A_i + k·B2·K_i must be Hurwitz with an H∞ norm from w to z below γ at each
   vertex i and for k ∈ {ε, (1+ε)/2, 1}.  Cross terms A_i + B2·K_j (i ≠ j) are not checked: B2
@@ -122,38 +124,107 @@ def hinf_norms(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1
 
     Each stack's grid is the one :func:`hinf_norm` would build for it alone (padded to a common
     length with NaN, which never wins), so a stack's norms do not depend on the others.
+
+    The sweep evaluates G(jω) in modal form, Σ_k r_k/(jω − λ_k) with A = V·diag(λ)·V⁻¹ and
+    residues r = (C V)ᵀ ∘ (V⁻¹ B) (numpy eig of each loop): 6 complex divisions per (loop, ω)
+    instead of a complex 6×6 solve (measured on the 1200 frozen loops of 200 verified designs:
+    0.18 s against 1.36 s, the same norms to 2e-15; κ(V) was 5e6 median, 9e7 max).  It is trusted per loop only where it is accurate: κ(V) ≤ :data:`MODAL_MAX_COND`
+    and, at the loop's peak frequency ω*, the modal value agrees with a direct solve of
+    (jω*I − A)x = B to :data:`MODAL_RTOL`; the value reported is that direct |G(jω*)| (a true
+    sample, so still a lower bound).  Any other loop is swept again by direct solves on the
+    same grid (:func:`hinf_norms_direct`, the previous implementation).
     """
     A = np.asarray(A, dtype=float)
     N, L, n = A.shape[0], A.shape[1], A.shape[-1]
-    lam = np.linalg.eigvals(A)
-    grids = []
-    for d in range(N):
-        mags = np.abs(lam[d][np.abs(lam[d]) > 0])
-        lo = min(w_min, 0.1 * mags.min()) if mags.size else w_min
-        hi = max(w_max, 10.0 * mags.max()) if mags.size else w_max
-        grids.append(np.unique(np.concatenate([[0.0], np.logspace(np.log10(lo), np.log10(hi),
-                                                                   n_grid), mags])))
-    size = np.repeat([g.size for g in grids], L)
-    w = np.full((N, max(size)), np.nan)
-    for d, g in enumerate(grids):
-        w[d, : g.size] = g
-    w = np.repeat(w, L, axis=0)  # (N·L, m): each loop on its stack's grid
-    A = A.reshape(N * L, n, n)
-    g = np.where(np.isnan(w), -np.inf, _gain(A, B, C, np.nan_to_num(w)))
-    best = g.max(axis=1)
-    r = np.arange(N * L)
+    lam, V = np.linalg.eig(A.reshape(N * L, n, n))
+    w, size = _grids(lam.reshape(N, L * n), n_grid, w_min, w_max)
+    w, size = np.repeat(w, L, axis=0), np.repeat(size, L)  # each loop on its stack's grid
+    A2 = A.reshape(N * L, n, n)
+    with np.errstate(all="ignore"):
+        cond = np.linalg.cond(V)  # inf for a defective A (singular V)
+        Vs = np.where((cond <= MODAL_MAX_COND)[:, None, None], V, np.eye(n))  # others: direct
+        vb = np.linalg.solve(Vs, np.broadcast_to(B.astype(complex), (N * L,) + B.shape))[..., 0]
+        r = (C @ Vs)[:, 0, :] * vb  # (N·L, n) residues
+        best, wstar = _sweep(lambda ww: _gain_modal(lam, r, ww), w, size)
+        direct = _gain(A2, B, C, wstar[:, None])[:, 0]
+        good = (np.isfinite(best) & np.isfinite(direct) & (cond <= MODAL_MAX_COND)
+                & (np.abs(best - direct) <= MODAL_RTOL * direct))
+    best = np.where(good, direct, best)
+    if not good.all():
+        bad = ~good
+        best[bad] = _sweep(lambda ww: _gain(A2[bad], B, C, ww), w[bad], size[bad])[0]
+    best = np.where(lam.real.max(axis=-1) >= 0, np.inf, best)
+    return best.reshape(N, L)
+
+
+#: The modal sweep is trusted for a loop whose eigenvector matrix has κ(V) at most this (its
+#: residues then carry relative errors ~κ·2e-16 ≤ 2e-8, far below HINF_RTOL).
+MODAL_MAX_COND = 1e8
+#: ... and whose modal |G(jω*)| at the peak agrees with a direct solve to this (relative).
+MODAL_RTOL = 1e-9
+
+
+def hinf_norms_direct(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1e5):
+    """:func:`hinf_norms` by a complex solve of (jωI − A)x = B at every (loop, ω) of the same
+    grid and zooms (the previous implementation; the modal sweep's fallback and reference)."""
+    A = np.asarray(A, dtype=float)
+    N, L, n = A.shape[0], A.shape[1], A.shape[-1]
+    lam = np.linalg.eigvals(A.reshape(N * L, n, n))
+    w, size = _grids(lam.reshape(N, L * n), n_grid, w_min, w_max)
+    w, size = np.repeat(w, L, axis=0), np.repeat(size, L)
+    A2 = A.reshape(N * L, n, n)
+    best = _sweep(lambda ww: _gain(A2, B, C, ww), w, size)[0]
+    best = np.where(lam.real.max(axis=-1) >= 0, np.inf, best)
+    return best.reshape(N, L)
+
+
+def _grids(lam, n_grid, w_min, w_max):
+    """Each stack's grid from its eigenvalues lam (N, k): w (N, m) [rad/s] NaN-padded, and
+    its length (N,).  0, n_grid log-spaced points over [w_min, w_max] widened to a decade
+    beyond the spectrum, and every |λ| > 0; sorted, without repeats (conjugate pairs)."""
+    mags = np.abs(lam)
+    pos = mags > 0
+    lo = np.minimum(w_min, 0.1 * np.min(np.where(pos, mags, np.inf), axis=1))
+    hi = np.maximum(w_max, 10.0 * np.max(np.where(pos, mags, -np.inf), axis=1))
+    a, b = np.log10(lo)[:, None], np.log10(hi)[:, None]
+    log = 10.0 ** (a + (b - a) * np.linspace(0.0, 1.0, n_grid)[None])
+    w = np.sort(np.concatenate([np.zeros((len(lam), 1)), log, np.where(pos, mags, np.nan)],
+                               axis=1), axis=1)  # NaN sorts last
+    rep = np.zeros(w.shape, bool)
+    rep[:, 1:] = w[:, 1:] == w[:, :-1]
+    w = np.sort(np.where(rep, np.nan, w), axis=1)
+    return w, np.sum(~np.isnan(w), axis=1)
+
+
+def _sweep(gain, w, size):
+    """Max of gain over each row's grid w (K, m) (NaN padding never wins), zoomed three times
+    on 16-point sub-grids around each row's four largest grid values.  ``gain(w)`` (K, m') →
+    (K, m').  Returns (best (K,), the ω where it was found (K,))."""
+    K = w.shape[0]
+    r = np.arange(K)
+    g = np.where(np.isnan(w), -np.inf, gain(np.nan_to_num(w)))
+    j0 = g.argmax(axis=1)
+    best, wbest = g[r, j0], w[r, j0]
+    order = np.argsort(g, axis=1)
     for k in range(4):  # zoom around each loop's k-th largest grid value
-        idx = np.argsort(g, axis=1)[:, -1 - k]
+        idx = order[:, -1 - k]
         a = w[r, np.maximum(idx - 1, 0)]
         b = w[r, np.minimum(idx + 1, size - 1)]
         for _ in range(3):
             sub = a[:, None] + (b - a)[:, None] * np.linspace(0.0, 1.0, 16)[None]
-            gs = _gain(A, B, C, sub)
+            gs = gain(sub)
             j = gs.argmax(axis=1)
-            best = np.maximum(best, gs.max(axis=1))
+            top = gs[r, j]
+            better = top > best
+            best, wbest = np.where(better, top, best), np.where(better, sub[r, j], wbest)
             a, b = sub[r, np.maximum(j - 1, 0)], sub[r, np.minimum(j + 1, 15)]
-    best = np.where(lam.real.max(axis=-1).reshape(-1) >= 0, np.inf, best)
-    return best.reshape(N, L)
+    return best, wbest
+
+
+def _gain_modal(lam, res, w):
+    """|Σ_k res_k/(jω − λ_k)| for loops with eigenvalues lam (K, n) and residues res (K, n),
+    on frequencies w (K, m): (K, m)."""
+    return np.abs(np.sum(res[:, None, :] / (1j * w[..., None] - lam[:, None, :]), axis=-1))
 
 
 def _gain(A, B, C, w):

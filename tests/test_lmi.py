@@ -221,3 +221,102 @@ def test_projection_is_verified_and_nearest():
 
     for i in range(2):
         assert dist(outs[i], targets[i]) <= dist(outs[1 - i], targets[i]) * (1 + 1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# The H∞ sweep in modal form against the direct solves and python-control
+
+
+@pytest.fixture(scope="module")
+def real_designs():
+    """Verified designs at four points: stage 1 alone and the default two stages (Clarabel)."""
+    dp = DesignProblem()
+    pts = [PAPER, (0.9, 1e-5), (0.1, 1e-6), (0.3, 1e-4)]
+    out = [dp.design(e, r, c) for e, r in pts for c in ("min_gamma", "logdet")]
+    assert all(r.verified for r in out)
+    return out
+
+
+def _loops(rs):
+    from jaxsusp.verify import _frozen_stack
+
+    return _frozen_stack(D.A, D.B2, np.array([r.K for r in rs]), np.array([r.eps for r in rs]))
+
+
+def test_modal_sweep_equals_direct_solves_and_python_control(real_designs):
+    """On real designs' frozen loops (κ(V) up to ~1e7) the modal sweep gives the direct
+    solves' norms to 1e-12 and python-control's dense-grid peak to 1e-6 (both lower bounds)."""
+    from jaxsusp.verify import hinf_norms, hinf_norms_direct
+
+    A = _loops(real_designs)
+    fast, direct = hinf_norms(A, D.B1, D.C), hinf_norms_direct(A, D.B1, D.C)
+    np.testing.assert_allclose(fast, direct, rtol=1e-12)
+    for j in (0, 3, 7):
+        for i in (0, 5):
+            ref = dense_hinf(A[j, i])
+            assert fast[j, i] >= ref * (1 - 1e-6)  # the zoomed sweep is at least as high
+            assert fast[j, i] <= ref * (1 + 1e-4)  # and a sample of the same curve
+    one = hinf_norms(A[2:3], D.B1, D.C)  # a stack's norms do not depend on the others
+    np.testing.assert_array_equal(one[0], fast[2])
+
+
+def test_modal_sweep_falls_back_where_it_would_be_inaccurate():
+    """A nearly defective loop (κ(V) ~ 1e12: modal residues ±1e6 that cancel) and an unstable
+    one among well-conditioned ones: the first is swept by direct solves (the same value as
+    hinf_norms_direct and python-control), the second is inf, the others are unchanged."""
+    from jaxsusp.verify import MODAL_MAX_COND, hinf_norms, hinf_norms_direct
+
+    rng = np.random.default_rng(1)
+    good = -np.diag([1.0, 3.0, 10.0, 30.0, 100.0, 300.0]) + 0.1 * rng.standard_normal((6, 6))
+    bad = -np.eye(6) * 20.0 + np.diag(np.full(5, 50.0), 1)
+    bad[1, 1] -= 1e-8  # distinct eigenvalues, nearly parallel eigenvectors
+    assert np.linalg.cond(np.linalg.eig(bad)[1]) > MODAL_MAX_COND
+    unstable = good + 400.0 * np.eye(6)
+    A = np.stack([good, bad, unstable])[:, None]
+    B, C = np.ones((6, 1)), np.ones((1, 6))
+    fast, direct = hinf_norms(A, B, C), hinf_norms_direct(A, B, C)
+    np.testing.assert_allclose(fast[:2], direct[:2], rtol=1e-12)
+    assert np.isinf(fast[2, 0]) and np.isinf(direct[2, 0])
+    ref = np.abs(control.ss(bad, B, C, 0)(1j * np.logspace(-3, 5, 40000))).max()
+    assert abs(fast[1, 0] - ref) <= 1e-4 * ref
+    np.testing.assert_array_equal(hinf_norms(A[:1], B, C)[0], fast[0])
+
+
+def test_stacked_verification_agrees_with_the_direct_sweep_on_good_and_broken(real_designs,
+                                                                              monkeypatch):
+    """verify_gains_many with the modal sweep gives the same verdicts and values as with the
+    direct sweep (the previous implementation), on real designs and on broken copies of them:
+    gains off by 1e-4, γ below the loops' swept norm, a NaN Q, an indefinite Q."""
+    from jaxsusp import verify
+
+    rs = real_designs
+    Q = np.array([r.Q for r in rs])
+    K = np.array([r.K for r in rs])
+    mu, g = np.array([r.mu for r in rs]), np.array([r.gamma for r in rs])
+    e, rho = np.array([r.eps for r in rs]), np.array([r.rho for r in rs])
+    Qb, Kb, gb = Q.copy(), K.copy(), g.copy()
+    Kb[0] *= 1 + 1e-4
+    gb[1] = 0.99 * verify.hinf_norms(_loops(rs[1:2]), D.B1, D.C).max()
+    Qb[2, 0, 0] = np.nan
+    Qb[3] = -Qb[3]
+    args = (np.concatenate([Q, Qb]), np.concatenate([K, Kb]), np.concatenate([mu, mu]),
+            np.concatenate([g, gb]), np.concatenate([e, e]), np.concatenate([rho, rho]))
+    fast = verify.verify_gains_many(D.A, D.B1, D.B2, D.C, D.ulim, *args)
+    monkeypatch.setattr(verify, "hinf_norms", verify.hinf_norms_direct)
+    slow = verify.verify_gains_many(D.A, D.B1, D.B2, D.C, D.ulim, *args)
+    assert [v.ok for v in fast] == [v.ok for v in slow] == [True] * 8 + [False] * 4 + [True] * 4
+    for a, b in zip(fast, slow):
+        assert a.reason == b.reason
+        np.testing.assert_allclose([a.hinf, a.margin19, a.max_real_eig],
+                                   [b.hinf, b.margin19, b.max_real_eig], rtol=1e-12)
+    assert "LMI (19)" in fast[9].reason  # γ below the norm: (19) cannot hold either
+
+
+def test_modal_sweep_of_a_defective_loop():
+    """A Jordan block (singular eigenvector matrix) is swept by direct solves, not refused."""
+    from jaxsusp.verify import hinf_norms, hinf_norms_direct
+
+    J = -5.0 * np.eye(6) + np.diag(np.ones(5), 1)
+    B, C = np.ones((6, 1)), np.ones((1, 6))
+    np.testing.assert_allclose(hinf_norms(J[None, None], B, C),
+                               hinf_norms_direct(J[None, None], B, C), rtol=1e-12)
