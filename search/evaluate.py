@@ -138,6 +138,7 @@ def _solved(res) -> dict:
         "reason": str(res.reason or ""),
         "status": str(res.status or ""),
         "solve_time": float(res.solve_time),
+        "solver": str(res.solver or ""),
         "guaranteed_road_energy": scope.get("guaranteed_road_energy"),
         "ellipsoid_in_ts_region": scope.get("ellipsoid_in_ts_region"),
     }
@@ -188,13 +189,14 @@ def _record_from_solve(point, solved) -> dict:
     """A record of one point (ε, ρ_p, δ) from its solve result (a dict or a TaskFailure)."""
     eps, rho, delta = (float(v) for v in point)
     rec = {"eps": eps, "rho": rho, "log10_rho": math.log10(rho), "delta": delta, "status": "",
-           "reason": "", "gamma": math.nan, "solve_time": math.nan, "guaranteed_road_energy": math.nan,
+           "reason": "", "gamma": math.nan, "solve_time": math.nan, "solver": "", "guaranteed_road_energy": math.nan,
            "ellipsoid_in_ts_region": None, "K": None}
     if isinstance(solved, TaskFailure):
         rec.update(status=solved.kind, reason=solved.reason)
         return rec
     rec["gamma"] = float(solved.get("gamma", math.nan))
     rec["solve_time"] = float(solved.get("solve_time", math.nan))
+    rec["solver"] = str(solved.get("solver", ""))  # who solved the kept design (jax, CLARABEL, ...)
     g = solved.get("guaranteed_road_energy")
     rec["guaranteed_road_energy"] = math.nan if g is None else float(g)
     rec["ellipsoid_in_ts_region"] = solved.get("ellipsoid_in_ts_region")

@@ -60,6 +60,17 @@ def test_certify_paper24(capsys):
     assert c["ellipsoid_in_ts_region"] is True and 0 < c["ellipsoid_q55"] <= 800.0**2
 
 
+def test_the_jax_backend_certifies_paper24_at_clarabels_gamma(capsys):
+    """certify --backend jax: the batched barrier method's answer, verified independently,
+    against the cvxpy/Clarabel one of the same problem (stage 1 is bounded: they must agree)."""
+    argv = ["certify", "--gains", "paper24", "--eps", "0.516", "--rho", "3.98e-5", "--json"]
+    rc, ref, _ = run_json(capsys, argv)
+    rc_jax, c, _ = run_json(capsys, [*argv, "--backend", "jax"])
+    assert rc == rc_jax == 0 and c["certified"] is True and c["margins"]["ok"] is True
+    assert c["solver"] == "JAX" and ref["solver"] != "JAX"
+    assert c["gamma"] == pytest.approx(ref["gamma"], rel=1e-3)
+
+
 def test_design_ellipsoid_in_region_flag(capsys):
     """At (0.1, 1e-5) the default design's ellipsoid reaches |F_a| ≈ 1.28 kN; with the flag it
     stays inside the ±800 N region, and the design still verifies."""
@@ -112,6 +123,7 @@ def test_certify_text_output(capsys, tmp_path):
     ["design", "--eps", "abc", "--rho", "1e-5"],
     ["design", "--eps", "0.5", "--rho", "1e-5", "--delta", "-0.1"],
     ["design", "--eps", "0.5"],
+    ["design", "--eps", "0.5", "--rho", "1e-5", "--backend", "julia"],
     ["certify", "--gains", "paper99", "--eps", "0.5", "--rho", "1e-5"],
     ["certify", "--gains", "paper24", "--eps", "0.5", "--rho", "0"],
 ])

@@ -1,4 +1,4 @@
-"""``jaxsusp certify --gains NAME|FILE.json --eps E --rho R [--json]``.
+"""``jaxsusp certify --gains NAME|FILE.json --eps E --rho R [--solver S] [--backend B] [--json]``.
 
 Keys certified and gamma (the smallest certified L2 gain with the gains fixed, with the
 deliberate 1e-6 margin at which it was verified), plus extras, among them the certificate's
@@ -9,6 +9,7 @@ result (exit 0); bad input exits 2.
 from __future__ import annotations
 
 from ..parsing import number_type
+from .design import add_backend_option
 
 #: Keys of the design JSON that certify repeats.
 _KEYS = ("eps", "rho", "status", "solver", "solver_status", "solve_time", "reason", "margins",
@@ -21,6 +22,7 @@ def register(subparsers) -> None:
     ps.add_argument("--eps", required=True, type=number_type("--eps"), help="saturation sector, in (0, 1)")
     ps.add_argument("--rho", required=True, type=number_type("--rho"), help="ellipsoid level rho_p > 0")
     ps.add_argument("--solver", default="auto", choices=["auto", "clarabel", "scs"])
+    add_backend_option(ps)
     ps.add_argument("--json", action="store_true", help="one JSON object on stdout")
     ps.set_defaults(func=run)
 
@@ -32,7 +34,7 @@ def run(args) -> int:
 
     eps, rho = check_eps_rho(args.eps, args.rho)
     K = load_gains(args.gains)
-    r = certify(K[0], K[1], eps, rho, solver=args.solver)
+    r = certify(K[0], K[1], eps, rho, solver=args.solver, backend=args.backend)
     d = r.as_dict()
     out = {"certified": r.feasible, "gamma": r.gamma if r.feasible else None,
            "gains": args.gains, **{k: d[k] for k in _KEYS}}
