@@ -54,8 +54,16 @@ _WORDS = {OPTIMAL: "optimal", INFEASIBLE: "infeasible", FAILED: "failed"}
 class IPMOptions:
     """Tolerances and limits (hashable: part of the jit cache key)."""
 
-    tol: float = 1e-8  #: stop when m/t ≤ tol·(1 + |f₀|)
-    mu: float = 20.0  #: t ← mu·t at each centred point
+    #: stop when m/t ≤ tol·(1 + |f₀|).  The answers must match Clarabel's to 1e-3 (γ*, and
+    #: the bounded stage-2 log det); a gap of 1e-5·(1 + γ²) moves γ* by < 1e-5 relative.  On 32
+    #: points of the search's range, Newton steps median/max, stage 1 | log det | logdet_travel
+    #: (all 32 optimal and verified in every row): tol 1e-8, mu 20: 79/92 | 57/61 | 76/91;
+    #: 1e-6, 20: 72/85 | 40/47 | 68/84; 1e-5, 20: 72/85 | 40/43 | 64/80; 1e-6, 10: 74/81 |
+    #: 44/48 | 66/71; 1e-5, 10: 71/78 | 37/40 | 63/68; 1e-6, 40: 80/98 | 48/69 | 72/79; and at
+    #: 1e-8, mu 100: 91/105 stage 1.  A batch runs as long as its slowest member (vmap), so the
+    #: maximum is what costs
+    tol: float = 1e-5
+    mu: float = 10.0  #: t ← mu·t at each centred point
     #: centred when the Newton decrement λ² < center.  Measured at (0.3, 1e-7), stage 1: 1e-2
     #: never centred within 400 steps (the min-γ set is unbounded in Q, Y: on such a ray λ
     #: stays near 1 while f₀ does not move), 0.25 took 283 steps, 1.0 201; raising t after a
