@@ -8,22 +8,22 @@ and adds the one nonlinear entry.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+from dataclasses import fields
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .controllers import Controller, IdealForce
+from .controllers import Controller, FuzzyPDC, IdealForce
 from .model import (
-    disturbance_matrix, input_matrix, membership, nonlinearity, output_matrix, state_matrix,
+    N_STATES, disturbance_matrix, input_matrix, membership, nonlinearity, output_matrix, state_matrix,
 )
 from .params import PlantParams, static_tyre_load
 from .roads import Road, road_input
-
-#: Ideal-force baselines keep the actuator states still (numpy: nothing is created on a
-#: JAX device at import).
-_MECHANICAL = np.array([1.0, 1.0, 1.0, 1.0, 0.0, 0.0])
 
 
 class PlantMatrices(NamedTuple):
@@ -44,20 +44,87 @@ def plant_matrices(p: PlantParams) -> PlantMatrices:
     )
 
 
-def _ideal_state(m: PlantMatrices, ctrl: IdealForce, x):
-    """For an ideal-force controller, x with x5 replaced by the commanded force."""
-    return x.at[4].set(ctrl.force(m.p, x))
+def components(x) -> tuple:
+    """The state as a tuple of its 6 components: from an array ``(6,)`` (its entries) or a
+    tuple of 6 (itself).  The fixed-step loop carries the tuple: under ``jax.vmap`` that is 6
+    contiguous ``(N,)`` arrays (structure of arrays) instead of one ``(N, 6)``."""
+    return x if isinstance(x, tuple) else tuple(x[j] for j in range(N_STATES))
+
+
+@functools.lru_cache(maxsize=1)
+def _structure() -> tuple[tuple[tuple[int, ...], ...], tuple[int, ...], tuple[int, ...], tuple[int, ...]]:
+    """Structural nonzeros of the plant: for each row of A(0) the columns that can be
+    nonzero, the rows of B1 and B2 that can, and the columns of C: the entries that are not a literal 0 of
+    :mod:`jaxsusp.model`, found by evaluating it at generic parameters (distinct positive
+    values, so that no entry vanishes by accident; the defaults would not do: c_t = 0)."""
+    generic = PlantParams(*(1.0 + 0.137 * i for i in range(len(fields(PlantParams)))))
+    with jax.ensure_compile_time_eval():
+        A = np.asarray(state_matrix(generic, 0.0))
+        b1 = np.asarray(disturbance_matrix(generic))[:, 0]
+        b2 = np.asarray(input_matrix(generic))[:, 0]
+        c = np.asarray(output_matrix(generic))[0]
+
+    def nonzero(v):
+        return tuple(int(i) for i in np.flatnonzero(v))
+
+    return tuple(nonzero(row) for row in A), nonzero(b1), nonzero(b2), nonzero(c)
+
+
+def _affine(m: PlantMatrices, x: tuple, w, u=None) -> list:
+    """Rows of A(0)·x + B1·w (+ B2·u) as a list of 6, from the components ``x`` (a tuple of 6).
+
+    Written as sums of scalar products over the structural nonzeros (:func:`_structure`)
+    instead of ``A0 @ x``: under ``jax.vmap`` a matrix product is a batched dot, which XLA
+    on a CPU runs as a kernel of its own that fuses with nothing, and the RK4 stage then was
+    6 kernels with their memory round trips.  As sums the whole step is elementwise and
+    fuses (measured in experiments/bench_sim.py, see :func:`jaxsusp.rollout.rollout`).
+    """
+    cols, w_rows, u_rows, _ = _structure()
+    rows = []
+    for i in range(N_STATES):
+        terms = [m.A0[i, j] * x[j] for j in cols[i]]
+        acc = terms[0] if terms else 0.0 * x[0]
+        for t in terms[1:]:
+            acc = acc + t
+        if i in w_rows:
+            acc = acc + m.b1[i] * w
+        if u is not None and i in u_rows:
+            acc = acc + m.b2[i] * u
+        rows.append(acc)
+    return rows
+
+
+def split_gains(ctrl: Controller) -> Controller:
+    """``ctrl`` with a :class:`FuzzyPDC`'s gains ``K`` (2, 6) as nested tuples of 12 scalars,
+    taken once before the loop; other controllers unchanged.  Under ``jax.vmap`` K is
+    ``(N, 2, 6)``, and each K[i, j] read inside the loop is a stride-12 gather per stage;
+    split outside it, each is a contiguous ``(N,)`` operand of the loop (measured at N = 1024,
+    one core: 15 % less time per step).  ``FuzzyPDC.voltage`` reads ``K[i][j]``: either form."""
+    if not isinstance(ctrl, FuzzyPDC) or isinstance(ctrl.K, tuple):
+        return ctrl
+    K = ctrl.K
+    return dataclasses.replace(ctrl, K=tuple(tuple(K[i, j] for j in range(N_STATES)) for i in range(2)))
+
+
+def field_components(m: PlantMatrices, ctrl: Controller, x, w) -> tuple:
+    """ẋ of the closed loop as a tuple of 6, at state ``x`` (a tuple of 6 or an array ``(6,)``)
+    and road velocity ``w`` [m/s]; the same arithmetic as :func:`vector_field`."""
+    x = components(x)
+    if isinstance(ctrl, IdealForce):
+        xe = x[:4] + (ctrl.force(m.p, x), x[5])
+        d = _affine(m, xe, w)
+        return tuple(d[:4]) + (d[4] * 0.0, d[5] * 0.0)  # the actuator states stay still
+    f = nonlinearity(m.p, x[4], x[5])
+    u = jnp.clip(ctrl.voltage(m.p, x), -m.p.ulim, m.p.ulim)
+    d = _affine(m, x, w, u)
+    d[4] = d[4] + m.a56 * f * x[5]  # the one entry of A(f) − A(0)
+    return tuple(d)
 
 
 def vector_field(m: PlantMatrices, ctrl: Controller, x: Float[Array, "6"], w) -> Float[Array, "6"]:
-    """ẋ of the closed loop at state ``x`` and road velocity ``w`` [m/s]."""
-    if isinstance(ctrl, IdealForce):
-        xe = _ideal_state(m, ctrl, x)
-        return (m.A0 @ xe + m.b1 * w) * _MECHANICAL
-    f = nonlinearity(m.p, x[4], x[5])
-    u = jnp.clip(ctrl.voltage(m.p, x), -m.p.ulim, m.p.ulim)
-    nonlinear = jnp.zeros(6).at[4].set(m.a56 * f * x[5])
-    return m.A0 @ x + nonlinear + m.b1 * w + m.b2 * u
+    """ẋ of the closed loop at state ``x`` and road velocity ``w`` [m/s]:
+    A(f)·x + B1·w + B2·sat(u) (ideal force: the mechanical rows with x5 the force)."""
+    return jnp.stack(field_components(m, ctrl, x, w))
 
 
 def nonlinear_rows(ctrl: Controller) -> tuple[int, ...] | None:
@@ -92,27 +159,32 @@ class Sample(NamedTuple):
     finite: jnp.ndarray  #: all states finite
 
 
-def observe(m: PlantMatrices, ctrl: Controller, road: Road, x: Float[Array, "6"], t) -> Sample:
-    """The outputs that metrics and plots use, at state ``x`` and time ``t`` [s]."""
+def observe(m: PlantMatrices, ctrl: Controller, road: Road, x, t) -> Sample:
+    """The outputs that metrics and plots use, at state ``x`` (an array ``(6,)`` or a tuple of
+    its 6 components) and time ``t`` [s]."""
     p = m.p
+    x = components(x)
     zr, w = road_input(road, t)
     if isinstance(ctrl, IdealForce):
-        xe = _ideal_state(m, ctrl, x)
-        force = xe[4]
+        force = ctrl.force(p, x)
+        xe = x[:4] + (force, x[5])
         u = 0.0 * force
         arg = p.Ps + 0.0 * force  # an ideal force has no square root to leave
-        accel = m.c @ xe
+        accel = _output(m, xe)
         cert_ratio = jnp.abs(force) / p.force_region
     else:
         force = x[4]
         u = ctrl.voltage(p, x)
         # The model holds only while |F_a| < P_s·A_s, whatever the sign of x6.
         arg = p.Ps - jnp.abs(x[4]) / p.As
-        accel = m.c @ x
+        accel = _output(m, x)
         cert_ratio = jnp.maximum(jnp.abs(force) / p.force_region, jnp.abs(u) * ctrl.eps / p.ulim)
     f = nonlinearity(p, x[4], x[5])
     tyre = p.kt * x[1]
     static = static_tyre_load(p)
+    finite = jnp.isfinite(x[0])
+    for xi in x[1:]:
+        finite = finite & jnp.isfinite(xi)
     return Sample(
         accel=accel,
         zs=x[0] + x[1] + zr,
@@ -132,5 +204,15 @@ def observe(m: PlantMatrices, ctrl: Controller, road: Road, x: Float[Array, "6"]
         sqrt_arg=arg,
         f=f,
         h1=membership(p, f),
-        finite=jnp.all(jnp.isfinite(x)),
+        finite=finite,
     )
+
+
+def _output(m: PlantMatrices, x: tuple):
+    """C·x [m/s²] as a sum over the structurally nonzero entries of C: no batched dot (see
+    :func:`_affine`)."""
+    cols = _structure()[3]
+    acc = m.c[cols[0]] * x[cols[0]]
+    for j in cols[1:]:
+        acc = acc + m.c[j] * x[j]
+    return acc

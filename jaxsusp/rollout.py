@@ -26,7 +26,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .controllers import Controller
-from .dynamics import Sample, nonlinear_rows, observe, plant_matrices, vector_field
+from .dynamics import (
+    Sample, components, field_components, nonlinear_rows, observe, plant_matrices, split_gains, vector_field,
+)
 from .metrics import FLAG_STEP_FAILURE, Observer
 from .params import PlantParams
 from .roads import Phasors, Road, bump_velocity, half_step_rotation, road_input, velocity_from_phasors
@@ -104,8 +106,11 @@ def rollout(plant: PlantParams, controller: Controller, road: Road | RoadTable, 
     :class:`RoadTable` (fixed-step solvers whose substep count divides the table's).
     """
     m = plant_matrices(plant)
+    controller = split_gains(controller)
 
-    def field(x, w):
+    def field(x, w):  # an array (6,) in, an array out; a tuple of 6 in, a tuple out
+        if isinstance(x, tuple):
+            return field_components(m, controller, x, w)
         return vector_field(m, controller, x, w)
 
     def sample(x, t, at=None):
@@ -165,8 +170,10 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
         raise ValueError(f"a table of {road.substeps} substeps serves no solver of {substeps}")
     stride = road.substeps // substeps if table else None  # columns per half step
 
-    def step(x, w, wm, w1):
-        return rk4_step(field, x, h, w, wm, w1) if rk4 else ros2_step(field, x, h, w, w1, jac)
+    def step(x, w, wm, w1):  # x: the tuple of the 6 components (see the carry below)
+        if rk4:
+            return rk4_step(field, x, h, w, wm, w1)
+        return components(ros2_step(field, jnp.stack(x), h, w, w1, jac))
 
     def interval(carry, row):
         k, x, w, acc = carry
@@ -192,12 +199,15 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
 
             x, w, _ = jax.lax.fori_loop(0, substeps, body, (x, w, Phasors.at(road, t0)), **unroll)
             s = sample(x, t0 + dt)
-        return (k + 1, x, w, _observed(observer, acc, s, k, n_observed)), ((x, s) if record else None)
+        return (k + 1, x, w, _observed(observer, acc, s, k, n_observed)), ((jnp.stack(x), s) if record else None)
 
     # The sample index rides in the carry (no length-n array of indices: a long horizon
-    # costs time, not memory).
+    # costs time, not memory).  The state is carried as a tuple of its 6 components: under
+    # vmap, 6 contiguous (N,) arrays that elementwise kernels read and write (measured at
+    # N = 1024 gain sets, 3 substeps, one core: 24–26 ns per field evaluation and member
+    # against 38–43 ns with an (N, 6) state and a batched dot per product).
     w0 = road.w[0, 0] if table else road_input(road, 0.0)[1]
-    carry = (jnp.asarray(0), jnp.zeros(6), w0, observer.init())
+    carry = (jnp.asarray(0), components(jnp.zeros(6)), w0, observer.init())
     xs = (road.w, road.zr, road.w_sample) if table else None
     if block is None:
         (_, _, _, acc), ys = jax.lax.scan(interval, carry, xs, length=n_steps)

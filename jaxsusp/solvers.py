@@ -55,12 +55,35 @@ class Adaptive(eqx.Module):
 
 def rk4_step(field, x, h, w0, wm, w1):
     """One RK4 step of ``ẋ = field(x, w)`` with step ``h`` [s], given the road velocity at the
-    step's start, middle and end [m/s]."""
-    k1 = field(x, w0)
-    k2 = field(x + 0.5 * h * k1, wm)
-    k3 = field(x + 0.5 * h * k2, wm)
-    k4 = field(x + h * k3, w1)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    step's start, middle and end [m/s]:
+
+        k_s = field(x + c_s·k_{s−1}, w_s),  c = (0, h/2, h/2, h),
+        x⁺ = x + h/6·(k1 + 2k2 + 2k3 + k4).
+
+    ``x`` is an array or a pytree of arrays (the rollout gives the tuple of the 6 state
+    components); ``field`` returns the same structure.  The four stages run as a loop of 4
+    (``fori_loop``, static bounds: differentiable) carrying k and the weighted sum, so that
+    XLA materialises each stage's k: unrolled, XLA on a CPU fuses the whole step into each
+    component's kernel and recomputes every earlier stage in every later one (the fused code
+    grew ~10× and ran 1.6–2× slower; a matrix product per stage, the previous form, cut the
+    recomputation by being unfusable, but as a batched dot it cost more than the field).
+    The arithmetic is the textbook expression's, term by term, in its order.
+    """
+    tm = jax.tree_util.tree_map
+    dtype = jnp.result_type(*jax.tree_util.tree_leaves(x))
+    c = jnp.array([0.0, 0.5 * h, 0.5 * h, h], dtype)
+    weight = jnp.array([1.0, 2.0, 2.0, 1.0], dtype)
+    w = jnp.stack([jnp.asarray(w0, dtype), jnp.asarray(wm, dtype), jnp.asarray(wm, dtype),
+                   jnp.asarray(w1, dtype)])
+
+    def stage(s, carry):
+        k, total = carry  # k_{s−1} (zero before the first stage), Σ weights·k so far
+        k = field(tm(lambda y, q: y + c[s] * q, x, k), w[s])
+        return k, tm(lambda t, q: t + weight[s] * q, total, k)  # 0 + 1·k1 is k1 exactly
+
+    zero = tm(jnp.zeros_like, x)
+    _, total = jax.lax.fori_loop(0, 4, stage, (zero, zero))
+    return tm(lambda y, t: y + (h / 6.0) * t, x, total)
 
 
 #: γ of ROS2: 1 + 1/√2 makes the method L-stable.
