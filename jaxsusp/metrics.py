@@ -17,7 +17,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .comfort import WkFilter, wk_discrete, wk_step
+from .comfort import WkFilter, wk_discrete
 from .dynamics import Sample
 from .errors import InputError
 
@@ -66,30 +66,38 @@ class Observer(eqx.Module):
         ...
 
 
+#: What :class:`Accumulator` packs, in order: sums of squares, peaks (maxima; a minimum is
+#: kept as the maximum of the negated value) and counts of samples.
+SUMS = ("accel2", "wk2", "zs2", "tyre2", "tyre_ratio2", "w2")
+PEAKS = ("accel", "zs", "deflection", "tyre", "force", "voltage", "f_max", "h1_max",
+         "neg_sqrt_arg", "neg_f_min", "neg_h1_min")
+COUNTS = ("tyre_lift", "saturated", "outside_ts", "outside_cert")
+
+
 class Accumulator(NamedTuple):
-    sum_accel2: jnp.ndarray
-    sum_wk2: jnp.ndarray
-    wk_state: jnp.ndarray  #: W_k filter state
-    max_accel: jnp.ndarray
-    sum_zs2: jnp.ndarray
-    max_zs: jnp.ndarray
-    max_deflection: jnp.ndarray
-    sum_tyre2: jnp.ndarray
-    max_tyre: jnp.ndarray
-    sum_tyre_ratio2: jnp.ndarray
-    n_tyre_lift: jnp.ndarray
-    max_force: jnp.ndarray
-    max_voltage: jnp.ndarray
-    n_saturated: jnp.ndarray
-    n_outside_ts: jnp.ndarray
-    n_outside_cert: jnp.ndarray
-    sum_w2: jnp.ndarray
-    min_sqrt_arg: jnp.ndarray
+    """The running sums, peaks and counts of one run, packed by kind into an array each
+    (names: :data:`SUMS`, :data:`PEAKS`, :data:`COUNTS`).
+
+    Why packed: XLA on a CPU runs each array of the scan's carry as a kernel of its own, and
+    23 scalars per run made the per-sample fold cost as much as 4 vector-field evaluations
+    (a quarter of the whole loop at 3 RK4 substeps, measured at N = 1024); packed, the fold
+    is a few kernels.  NaN propagates through sums and maxima as before.
+    """
+
+    sums: jnp.ndarray  #: (len(SUMS),) float
+    peaks: jnp.ndarray  #: (len(PEAKS),) float, from −inf
+    counts: jnp.ndarray  #: (len(COUNTS),) int
+    wk_state: jnp.ndarray  #: W_k filter state (n,)
     all_finite: jnp.ndarray
-    f_min: jnp.ndarray
-    f_max: jnp.ndarray
-    h1_min: jnp.ndarray
-    h1_max: jnp.ndarray
+
+    def get(self, name: str):
+        """One packed entry by its name (a minimum by its ``neg_`` name, negated back)."""
+        for names, arr in ((SUMS, self.sums), (PEAKS, self.peaks), (COUNTS, self.counts)):
+            if name in names:
+                return arr[names.index(name)]
+        if "neg_" + name in PEAKS:
+            return -self.peaks[PEAKS.index("neg_" + name)]
+        raise KeyError(name)
 
 
 class Metrics(NamedTuple):
@@ -147,78 +155,78 @@ class MetricsObserver(Observer):
         self.wk = wk_filter_for(self.dt)
 
     def init(self) -> Accumulator:
-        z, zi = jnp.asarray(0.0), jnp.asarray(0)
-        inf = jnp.asarray(jnp.inf)
+        # Peaks start at 0 for magnitudes and at −inf for the signed extremes (f, h1, and the
+        # negated minima), as the unpacked accumulator did.
+        start = [0.0] * 6 + [-np.inf] * 5
         return Accumulator(
-            sum_accel2=z, sum_wk2=z, wk_state=jnp.zeros(np.shape(self.wk.Ad)[0]), max_accel=z,
-            sum_zs2=z, max_zs=z, max_deflection=z, sum_tyre2=z, max_tyre=z, sum_tyre_ratio2=z,
-            n_tyre_lift=zi, max_force=z, max_voltage=z, n_saturated=zi, n_outside_ts=zi,
-            n_outside_cert=zi, sum_w2=z, min_sqrt_arg=inf, all_finite=jnp.asarray(True),
-            f_min=inf, f_max=-inf, h1_min=inf, h1_max=-inf,
+            sums=jnp.zeros(len(SUMS)), peaks=jnp.asarray(start), counts=jnp.zeros(len(COUNTS), int),
+            wk_state=jnp.zeros(np.shape(self.wk.Ad)[0]), all_finite=jnp.asarray(True),
         )
 
     def update(self, acc: Accumulator, s: Sample) -> Accumulator:
         """Fold one sample in.  NaN propagates through sums and maxima, and clears ``all_finite``."""
         finite = s.finite & jnp.isfinite(s.accel) & jnp.isfinite(s.voltage)
-        wk_state, wk_accel = wk_step(acc.wk_state, s.accel, self.wk)
+        wk_state, wk_accel = _wk_step(acc.wk_state, s.accel, self.wk)
+        sums = jnp.stack([s.accel**2, wk_accel**2, s.zs**2, s.tyre_load**2, s.tyre_ratio**2,
+                          s.road_velocity**2])
+        peaks = jnp.stack([jnp.abs(s.accel), jnp.abs(s.zs), jnp.abs(s.deflection), jnp.abs(s.tyre_load),
+                           jnp.abs(s.force), jnp.abs(s.voltage), s.f, s.h1, -s.sqrt_arg, -s.f, -s.h1])
+        counts = jnp.stack([s.tyre_lift, s.saturated, s.outside_ts, s.outside_cert]).astype(acc.counts.dtype)
         return Accumulator(
-            sum_accel2=acc.sum_accel2 + s.accel**2,
-            sum_wk2=acc.sum_wk2 + wk_accel**2,
-            wk_state=wk_state,
-            max_accel=jnp.maximum(acc.max_accel, jnp.abs(s.accel)),
-            sum_zs2=acc.sum_zs2 + s.zs**2,
-            max_zs=jnp.maximum(acc.max_zs, jnp.abs(s.zs)),
-            max_deflection=jnp.maximum(acc.max_deflection, jnp.abs(s.deflection)),
-            sum_tyre2=acc.sum_tyre2 + s.tyre_load**2,
-            max_tyre=jnp.maximum(acc.max_tyre, jnp.abs(s.tyre_load)),
-            sum_tyre_ratio2=acc.sum_tyre_ratio2 + s.tyre_ratio**2,
-            n_tyre_lift=acc.n_tyre_lift + s.tyre_lift.astype(int),
-            max_force=jnp.maximum(acc.max_force, jnp.abs(s.force)),
-            max_voltage=jnp.maximum(acc.max_voltage, jnp.abs(s.voltage)),
-            n_saturated=acc.n_saturated + s.saturated.astype(int),
-            n_outside_ts=acc.n_outside_ts + s.outside_ts.astype(int),
-            n_outside_cert=acc.n_outside_cert + s.outside_cert.astype(int),
-            sum_w2=acc.sum_w2 + s.road_velocity**2,
-            min_sqrt_arg=jnp.minimum(acc.min_sqrt_arg, s.sqrt_arg),
-            all_finite=acc.all_finite & finite,
-            f_min=jnp.minimum(acc.f_min, s.f),
-            f_max=jnp.maximum(acc.f_max, s.f),
-            h1_min=jnp.minimum(acc.h1_min, s.h1),
-            h1_max=jnp.maximum(acc.h1_max, s.h1),
+            sums=acc.sums + sums, peaks=jnp.maximum(acc.peaks, peaks), counts=acc.counts + counts,
+            wk_state=wk_state, all_finite=acc.all_finite & finite,
         )
 
     def finalize(self, acc: Accumulator, n: int, solver_flags=0) -> Metrics:
         """Metrics over ``n`` samples; ``solver_flags`` (e.g. a step failure) are ORed in."""
+        g = acc.get
         flags = (
             jnp.where(acc.all_finite, 0, FLAG_NONFINITE)
-            | jnp.where(acc.min_sqrt_arg > 0, 0, FLAG_SQRT_DOMAIN)
-            | jnp.where(acc.n_tyre_lift > 0, FLAG_TYRE_LIFT, 0)
+            | jnp.where(g("sqrt_arg") > 0, 0, FLAG_SQRT_DOMAIN)
+            | jnp.where(g("tyre_lift") > 0, FLAG_TYRE_LIFT, 0)
             | solver_flags
         )
         return Metrics(
-            rms_accel=jnp.sqrt(acc.sum_accel2 / n),
-            wk_rms_accel=jnp.sqrt(acc.sum_wk2 / n),
-            peak_accel=acc.max_accel,
-            rms_zs=jnp.sqrt(acc.sum_zs2 / n),
-            peak_zs=acc.max_zs,
-            max_deflection=acc.max_deflection,
-            rms_tyre_load=jnp.sqrt(acc.sum_tyre2 / n),
-            peak_tyre_load=acc.max_tyre,
-            rms_tyre_ratio=jnp.sqrt(acc.sum_tyre_ratio2 / n),
-            tyre_lift_fraction=acc.n_tyre_lift / n,
-            max_force=acc.max_force,
-            max_voltage=acc.max_voltage,
-            saturation_fraction=acc.n_saturated / n,
-            ts_violation=acc.n_outside_ts / n,
-            cert_violation=acc.n_outside_cert / n,
-            road_energy=acc.sum_w2 * self.dt,
-            f_min=acc.f_min,
-            f_max=acc.f_max,
-            h1_min=acc.h1_min,
-            h1_max=acc.h1_max,
+            rms_accel=jnp.sqrt(g("accel2") / n),
+            wk_rms_accel=jnp.sqrt(g("wk2") / n),
+            peak_accel=g("accel"),
+            rms_zs=jnp.sqrt(g("zs2") / n),
+            peak_zs=g("zs"),
+            max_deflection=g("deflection"),
+            rms_tyre_load=jnp.sqrt(g("tyre2") / n),
+            peak_tyre_load=g("tyre"),
+            rms_tyre_ratio=jnp.sqrt(g("tyre_ratio2") / n),
+            tyre_lift_fraction=g("tyre_lift") / n,
+            max_force=g("force"),
+            max_voltage=g("voltage"),
+            saturation_fraction=g("saturated") / n,
+            ts_violation=g("outside_ts") / n,
+            cert_violation=g("outside_cert") / n,
+            road_energy=g("w2") * self.dt,
+            f_min=g("f_min"),
+            f_max=g("f_max"),
+            h1_min=g("h1_min"),
+            h1_max=g("h1_max"),
             valid=flags == 0,
             flags=flags,
         )
+
+
+def _wk_step(state, a_k, filt: WkFilter):
+    """One sample of the W_k filter, as :func:`jaxsusp.comfort.wk_step`: (state (n,),
+    a_k [m/s²]) -> (new state (n,), weighted a_k), its matrix products written as sums of
+    scalar products with the filter's (numpy, constant) entries, exact zeros left out: under
+    ``jax.vmap`` ``Ad @ state`` is a batched dot, a kernel of its own on a CPU, per sample."""
+    Ad, Bd, Cd, Dd = (np.asarray(m) for m in filt)
+
+    def row(coef, extra):
+        acc = extra
+        for j in np.flatnonzero(coef):
+            acc = acc + float(coef[j]) * state[j]
+        return acc
+
+    y = row(Cd, float(Dd) * a_k)
+    return jnp.stack([row(Ad[i], float(Bd[i]) * a_k) for i in range(Ad.shape[0])]), y
 
 
 @functools.lru_cache(maxsize=8)
