@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import sys
@@ -135,6 +136,9 @@ def main(argv=None) -> int:
         "designs_per_second": best["designs_per_second"],
         "speedup": best["designs_per_second"] * scipy_per_design,
         "peak_rss_mb": peak_rss_mb, "peak_rss_at_n": best["n"],
+        # 1, 5, 15 min load averages at the end: on a shared machine a throughput is only
+        # comparable with one measured under the same load.
+        "load_average": list(os.getloadavg()),
         "path_costs": costs,
         "max_cost_vs_ordinary": max(r["cost_vs_ordinary"] for r in costs.values()),
     }
@@ -157,7 +161,8 @@ def main(argv=None) -> int:
                   f"{c['valid']:>6}  {c['paths']}")
         d = result["diffrax_tsit5"]
         print(f"diffrax Tsit5 vmapped, N={d['n']}: {d['designs_per_second']:.1f} designs/s, max rel err {d['max_rel_error_vs_scipy']:.2e}")
-        print(f"peak RSS {peak_rss_mb:.0f} MB (process, after N={best['n']}); written {args.out}")
+        print(f"peak RSS {peak_rss_mb:.0f} MB (process, after N={best['n']}); load average "
+              f"{' '.join(f'{v:.2f}' for v in result['load_average'])}; written {args.out}")
     return 0
 
 
