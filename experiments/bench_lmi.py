@@ -33,6 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
+import jaxsusp
+
+jaxsusp.configure()  # float64, one XLA host device per core, the compilation cache
+
 _P = None
 
 
@@ -56,11 +60,17 @@ def _rel(a, b) -> float:
     return float(abs(a - b) / max(abs(b), 1e-300))
 
 
-def compare_jax(pts, criterion: str = "logdet") -> dict:
-    """design_many with backend jax vs cvxpy on the same points, side by side."""
+def compare_jax(pts, criterion: str = "logdet", box_logdet: float | None = None) -> dict:
+    """design_many with backend jax vs cvxpy on the same points, side by side.
+
+    ``box_logdet``: the JAX rung's box for a log-det objective (None: its default, the box of
+    stage 1).  logdet_travel's bound Q̃₀₀ ≤ 64/ρ_p exceeds the default box 1e7 below
+    ρ_p = 6.4e-6, where the box, not the bound, then decides the JAX answer."""
+    from jaxsusp.lmi_ipm import IPMOptions, JaxBackend
     from jaxsusp.synthesis import DesignProblem
 
-    J, C = DesignProblem(backend="jax"), DesignProblem(backend="cvxpy")
+    J = DesignProblem(backend=JaxBackend(IPMOptions(box_logdet=box_logdet)))
+    C = DesignProblem(backend="cvxpy")
     eps, rho = np.array(pts).T
     t = time.perf_counter()
     J.design_many(eps, rho, criterion)  # compiles (one shape per stage and batch bucket)
@@ -76,19 +86,20 @@ def compare_jax(pts, criterion: str = "logdet") -> dict:
     both = [(a, b) for a, b in zip(rj, rc) if a.verified and b.verified]
     d_gamma = [_rel(a.gamma_star, b.gamma_star) for a, b in both]
     two = [(a, b) for a, b in both if a.criterion == b.criterion == criterion != "min_gamma"]
+    # the stage-2 optimum: only logdet_travel has one (plain log det grows with the box)
     d_obj = [_rel(_logdet_scaled(a, T), _logdet_scaled(b, T)) for a, b in two] \
-        if criterion == "logdet" else []
+        if criterion in ("logdet", "logdet_travel") else []
     # log det Q̃ is not bounded above on the stage-2 set (it grows by ln 10 per decade of the
     # JAX box, along Q̃₀₀): which backend went further, not only how far apart they are
     excess = [_logdet_scaled(a, T) - _logdet_scaled(b, T) for a, b in two] \
-        if criterion == "logdet" else []
+        if criterion in ("logdet", "logdet_travel") else []
     by = {}
     for a in rj:  # which rung delivered each JAX-backend design (its last stage)
         by[a.solver or a.status] = by.get(a.solver or a.status, 0) + 1
     n_ok_j, n_ok_c = sum(a.verified for a in rj), sum(b.verified for b in rc)
     t_verify = _verify_cost(J.engine, [a for a in rj if a.verified])
     return {
-        "criterion": criterion, "designs": len(pts),
+        "criterion": criterion, "designs": len(pts), "box_logdet": box_logdet,
         "jax_verified": n_ok_j, "cvxpy_verified": n_ok_c,
         "jax_seconds": round(t_jax, 3), "jax_seconds_with_compile": round(t_first, 3),
         "cvxpy_seconds": round(t_cvx, 3),
@@ -213,6 +224,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results/bench_lmi.json")
     ap.add_argument("--only-jax", action="store_true",
                     help="skip the rebuild/param/pool/many rows (the JAX comparison only)")
+    ap.add_argument("--criteria", default=None,
+                    help="comma-separated stage-2 criteria of the JAX comparison on the search's "
+                         "range (default logdet,min_gamma; --quick min_gamma); logdet_travel has "
+                         "a maximum, so its stage-2 difference to Clarabel means something")
+    ap.add_argument("--box-logdet", type=float, default=None,
+                    help="the JAX rung's box for a log-det objective (default: stage 1's 1e7)")
     ap.add_argument("--box-sweep", action="store_true",
                     help="only: stage 2 at (0.3, 1e-4) by the JAX rung for boxes 1e6, 1e7, 1e8")
     args = ap.parse_args(argv)
@@ -249,9 +266,11 @@ def main(argv=None) -> int:
             continue
         # stage 1 alone (min_gamma) too on the search's range: the JAX rung's own share
         # --quick: stage 1 only (each formulation costs 10-20 s of compilation)
-        for criterion in (("min_gamma",) if args.quick else ("logdet", "min_gamma")
-                          if region == "search" else ("logdet",)):
-            r = {"region": region, **compare_jax(points(n_cmp, 1, er, lr), criterion)}
+        crits = (("min_gamma",) if args.quick else ("logdet", "min_gamma")) \
+            if args.criteria is None else tuple(args.criteria.split(","))
+        for criterion in crits if region == "search" else ("logdet",):
+            r = {"region": region, **compare_jax(points(n_cmp, 1, er, lr), criterion,
+                                                 args.box_logdet)}
             jax_rows.append(r)
             if not args.json:
                 print(f"jax vs cvxpy, {region}, {criterion} ({r['designs']} points): "

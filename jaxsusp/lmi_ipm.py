@@ -84,6 +84,8 @@ class IPMOptions:
     #: (0.05, 1e-7) on a flat optimum, its stage-2 Q̃ up to 4.2e7 on the search's range (where
     #: the log det has no maximum and each solver stops somewhere)
     box: float = 1e7
+    #: the same box for a −log det G objective (stage 2); None: ``box``
+    box_logdet: float | None = None
     #: for a linear f₀ the first t gives a gap bound m/t of at most this·(1 + |f₀(z₀)|).  Stage 1
     #: on 32 points of the search's range, Newton steps (median/max): 0.01 → 108/124, 0.1 → 88/95,
     #: 1 → 79/92, 3 → 81/97, off → 82/95 (at 0.01 phase 1 began with λ ≈ 2e3 and steps of 1e-3)
@@ -220,13 +222,14 @@ def _solve(groups, sup, c, G, phat, start, m: int, opts: IPMOptions):
     s0 = 1.0 + jnp.maximum(0.0, -jnp.min(jnp.array([jnp.min(gershgorin(F[:, 0])) for F in Fs])))
     e_s = jnp.zeros(n + 2).at[-1].set(1.0)
     xs = jnp.where(jnp.isfinite(start), start, 0.0)
-    use = (jnp.all(jnp.isfinite(start)) & jnp.all(jnp.abs(xs) < opts.box)
+    box2 = opts.box if G is None or opts.box_logdet is None else opts.box_logdet
+    use = (jnp.all(jnp.isfinite(start)) & jnp.all(jnp.abs(xs) < box2)
            & jnp.all(jnp.array([jnp.all(is_pd(chol(M))) for M in blocks_at(Fs, sup, xs)])))
     z0 = jnp.where(use, jnp.append(xs, -1e-300), jnp.append(jnp.zeros(n), s0))
     z1, st1, it1, _ = _barrier(Fa, sup_a, e_s, None, m + 2 * n, z0, opts, True,
-                               jnp.where(use, opts.box, opts.box1))
+                               jnp.where(use, box2, opts.box1))
     x, st2, it2, f0 = _barrier(Fs, sup, cm, None if G is None else (Gm, G[1]), m + 2 * n,
-                               z1[:-1], opts, False)
+                               z1[:-1], opts, False, box2)
     status = jnp.where(st1 == OPTIMAL, st2, st1)
     return x, jnp.where(finite, status, FAILED), it1 + jnp.where(st1 == OPTIMAL, it2, 0), f0
 
