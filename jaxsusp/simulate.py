@@ -154,9 +154,12 @@ def _shard(a: np.ndarray):
 
 
 #: Largest batch one call integrates; larger groups run as several calls.  Measured on road
-#: (25), 4096 gain sets: chunks of 1024 ran 1.7× faster than one call of 4096 (the working
-#: set of a step then stays in cache).
-CHUNK = 1024
+#: (25), 4096 gain sets, 2 host devices: with the (N, 6) state and batched dots, chunks of
+#: 1024 ran 1.7× faster than one call of 4096 (the working set of a step then stayed in
+#: cache); with the elementwise stage loop (a tuple state, :func:`jaxsusp.solvers.rk4_step`)
+#: chunks of 2048 and one call of 4096 ran alike and 1.25–1.3× faster than chunks of 1024
+#: (2 s horizon, interleaved, load ~4: 1.24 and 1.22 s against 1.58 s).
+CHUNK = 2048
 #: Groups at least this large compile with a static (unrolled) substep count: 10–30 % faster
 #: per step, worth a compilation; smaller groups share one program with a traced count.
 STATIC_GROUP = 256
