@@ -54,9 +54,10 @@ def components(x) -> tuple:
 @functools.lru_cache(maxsize=1)
 def _structure() -> tuple[tuple[tuple[int, ...], ...], tuple[int, ...], tuple[int, ...], tuple[int, ...]]:
     """Structural nonzeros of the plant: for each row of A(0) the columns that can be
-    nonzero, the rows of B1 and B2 that can, and the columns of C: the entries that are not a literal 0 of
-    :mod:`jaxsusp.model`, found by evaluating it at generic parameters (distinct positive
-    values, so that no entry vanishes by accident; the defaults would not do: c_t = 0)."""
+    nonzero, the rows of B1 and B2 that can, and the columns of C: the entries that are not
+    a literal 0 of :mod:`jaxsusp.model`, found by evaluating it at generic parameters
+    (distinct positive values, so that no entry vanishes by accident; the defaults would
+    not do: c_t = 0)."""
     generic = PlantParams(*(1.0 + 0.137 * i for i in range(len(fields(PlantParams)))))
     with jax.ensure_compile_time_eval():
         A = np.asarray(state_matrix(generic, 0.0))
@@ -75,9 +76,10 @@ def _affine(m: PlantMatrices, x: tuple, w, u=None) -> list:
 
     Written as sums of scalar products over the structural nonzeros (:func:`_structure`)
     instead of ``A0 @ x``: under ``jax.vmap`` a matrix product is a batched dot, which XLA
-    on a CPU runs as a kernel of its own that fuses with nothing, and the RK4 stage then was
-    6 kernels with their memory round trips.  As sums the whole step is elementwise and
-    fuses (measured in experiments/bench_sim.py, see :func:`jaxsusp.rollout.rollout`).
+    on a CPU runs as a kernel of its own (YNNPACK) that fuses with nothing; two per stage
+    cost more than the rest of the field.  As sums, each component of a stage is one
+    elementwise kernel (the stage loop of :func:`jaxsusp.solvers.rk4_step` keeps XLA from
+    fusing the stages into each other).
     """
     cols, w_rows, u_rows, _ = _structure()
     rows = []

@@ -115,3 +115,85 @@ def test_road_table_is_the_road_at_every_node():
         zr, w = zip(*(road_input(road, (k + 1) * dt) for k in range(n)))
         np.testing.assert_allclose(np.asarray(tab.zr), np.array(zr, float), rtol=0, atol=1e-15)
         np.testing.assert_allclose(np.asarray(tab.w_sample), np.array(w, float), rtol=0, atol=1e-12 * scale)
+
+
+def _matrix_field(plant, ctrl, x, w):
+    """ẋ by the matrix form of docs/model.md: A(f)·x + B1·w + B2·sat(u) (numpy, float64), the
+    ideal-force baselines as (A(0)·x_e + B1·w) on the mechanical rows, x_e = x with x5 = F."""
+    from jaxsusp.model import disturbance_matrix, input_matrix, membership, nonlinearity, state_matrix
+
+    x = np.asarray(x, float)
+    B1, B2 = np.asarray(disturbance_matrix(plant))[:, 0], np.asarray(input_matrix(plant))[:, 0]
+    if isinstance(ctrl, js.FuzzyPDC):
+        f = float(nonlinearity(plant, x[4], x[5]))
+        h1 = float(membership(plant, f))
+        K = np.asarray(ctrl.K)
+        u = np.clip((h1 * K[0] + (1 - h1) * K[1]) @ x, -plant.ulim, plant.ulim)
+        return np.asarray(state_matrix(plant, f)) @ x + B1 * w + B2 * u
+    xe = x.copy()
+    xe[4] = float(ctrl.force(plant, jnp.asarray(x)))
+    return (np.asarray(state_matrix(plant, 0.0)) @ xe + B1 * w) * np.array([1, 1, 1, 1, 0, 0])
+
+
+def test_elementwise_field_is_the_matrix_form(plant):
+    """The vector field as sums of scalar products over the plant's structural nonzeros (no
+    batched dots) is A(f)·x + B1·w + B2·sat(u) to rounding, for the PDC (valve inside and far
+    beyond saturation) and the ideal-force baselines, on an array state and on the tuple of
+    its components that the loop carries; also with c_t ≠ 0 (a B1 and A entry that the
+    default plant has at zero)."""
+    from jaxsusp.dynamics import field_components
+
+    rng = np.random.default_rng(3)
+    scale = np.array([0.01, 0.002, 0.2, 0.5, 300.0, 1e-5])
+    damped = js.plant_params(ct=150.0)
+    for p in (plant, damped):
+        m = plant_matrices(p)
+        for ctrl in (js.FuzzyPDC(jnp.asarray(js.load_gains("paper27"))), js.Passive(), js.Skyhook()):
+            for amp in (1e-3, 1.0, 30.0):
+                x = rng.normal(size=6) * scale * amp
+                w = float(rng.normal()) * 0.3
+                want = _matrix_field(p, ctrl, x, w)
+                tol = 1e-12 * np.max(np.abs(want))
+                got = np.asarray(vector_field(m, ctrl, jnp.asarray(x), w))
+                np.testing.assert_allclose(got, want, rtol=1e-12, atol=tol)
+                parts = field_components(m, ctrl, tuple(jnp.asarray(v) for v in x), w)
+                np.testing.assert_allclose(np.array([float(v) for v in parts]), want, rtol=1e-12, atol=tol)
+
+
+def test_rk4_stage_loop_is_the_textbook_step(plant):
+    """rk4_step (its stages a loop of 4, on an array or a tuple state) gives the textbook
+    RK4 step x + h/6·(k1 + 2k2 + 2k3 + k4) to rounding, and jax.grad goes through it."""
+    from jaxsusp.solvers import rk4_step
+
+    m = plant_matrices(plant)
+    ctrl = js.FuzzyPDC(jnp.asarray(js.load_gains("paper24")))
+
+    def field(x, w):
+        return vector_field(m, ctrl, x, w)
+
+    x = jnp.asarray(np.array([0.01, 0.002, 0.2, 0.5, 300.0, 1e-5]) * 0.7)
+    h, w0, wm, w1 = 1e-3 / 3, 0.1, 0.11, 0.12
+    k1 = field(x, w0)
+    k2 = field(x + 0.5 * h * k1, wm)
+    k3 = field(x + 0.5 * h * k2, wm)
+    k4 = field(x + h * k3, w1)
+    want = np.asarray(x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4))
+    np.testing.assert_allclose(np.asarray(rk4_step(field, x, h, w0, wm, w1)), want, rtol=1e-14, atol=0)
+    tup = rk4_step(lambda y, w: tuple(field(jnp.stack(y), w)), tuple(x), h, w0, wm, w1)
+    np.testing.assert_allclose(np.array([float(v) for v in tup]), want, rtol=1e-14, atol=0)
+
+    def textbook(f, y):
+        q1 = f(y, w0)
+        q2 = f(y + 0.5 * h * q1, wm)
+        q3 = f(y + 0.5 * h * q2, wm)
+        return y + (h / 6.0) * (q1 + 2.0 * q2 + 2.0 * q3 + f(y + h * q3, w1))
+
+    small = x * 1e-2  # |u| < u_lim: the gain gradient is not cut by the saturation
+
+    def last(step):
+        return lambda K: step(lambda y, w: vector_field(m, js.FuzzyPDC(K), y, w), small)[5]
+
+    g = np.asarray(jax.grad(last(lambda f, y: rk4_step(f, y, h, w0, wm, w1)))(ctrl.K))
+    g_want = np.asarray(jax.grad(last(textbook))(ctrl.K))
+    assert np.any(g != 0)
+    np.testing.assert_allclose(g, g_want, rtol=1e-12, atol=1e-12 * np.max(np.abs(g_want)))
