@@ -249,7 +249,11 @@ def _solve_batch(groups, c, G, phat, start, sup, sup_G, m: int, opts: IPMOptions
 #: XLA thread parked on a futex after 12 s of CPU, > 5 min), while batches of 32 ran in
 #: 0.75 s (23.5 ms a point); larger batches are cut into chunks of this size.  Chunks of 64
 #: do return, but were no cheaper per member and Newton step (189 against 175 µs, 64 points).
-CHUNK = 32
+#: Chunks of 8 (the smallest bucket, so one compiled shape per formulation): 100 two-stage
+#: designs, interleaved runs, median 49.7 designs/s against 45.1 (16) and 40.5 (32); stage 1
+#: alone 0.62-0.66 s against 0.70-0.72 s for 64 points (a vmapped loop runs as long as its
+#: slowest member, and smaller chunks wait less)
+CHUNK = 8
 
 
 def _bucket(b: int) -> int:
