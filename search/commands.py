@@ -48,7 +48,7 @@ def _common(p) -> None:
                    help="per task [s]: one chunk of points (a failed chunk is re-solved point by point)")
     p.add_argument("--synth", action="append", metavar="NAME=VALUE",
                    help="option of the synthesis (repeatable): criterion, delta, solver, ellipsoid_in_region, "
-                   "backend (cvxpy | jax)")
+                   "backend (jax, the default for a new run, or cvxpy)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -100,6 +100,7 @@ def _envelope(args):
 
 
 def _config(args):
+    from .evaluate import new_run_options
     from .ga import SearchConfig
 
     validation = None if str(args.validation).lower() == "none" else args.validation
@@ -108,7 +109,8 @@ def _config(args):
         eps_bounds=tuple(args.eps_range), log_rho_bounds=tuple(args.log_rho_range),
         delta_bounds=tuple(args.delta_range), scenarios=args.scenarios, validation=validation,
         objectives=args.objectives, envelope=_envelope(args), stiff=args.stiff,
-        synth_options=parse_assignments(args.synth, "--synth", numeric=False), time_limit=args.time_limit,
+        synth_options=new_run_options(parse_assignments(args.synth, "--synth", numeric=False)),
+        time_limit=args.time_limit,
     ).check()
 
 
@@ -263,13 +265,14 @@ def _grid_config(args) -> dict:
     """Everything that determines a grid's cells (saved in its checkpoint), checked."""
     from dataclasses import asdict
 
-    from .evaluate import EvalSetup, check_synth_options
+    from .evaluate import EvalSetup, check_synth_options, new_run_options
     from .grid import GRID_EPS, GRID_LOG_RHO, grid_axes
 
     cfg = {"n_eps": args.n_eps, "n_rho": args.n_rho, "eps_range": list(args.eps_range or GRID_EPS),
            "log_rho_range": list(args.log_rho_range or GRID_LOG_RHO), "scenarios": args.scenarios,
            "objectives": args.objectives, "envelope": asdict(_envelope(args)), "stiff": args.stiff,
-           "synth_options": check_synth_options(parse_assignments(args.synth, "--synth", numeric=False)),
+           "synth_options": check_synth_options(new_run_options(parse_assignments(args.synth, "--synth",
+                                                                                  numeric=False))),
            "time_limit": args.time_limit}
     if args.delta is not None:
         cfg["synth_options"]["delta"] = args.delta

@@ -91,6 +91,17 @@ def _scenario_set(spec: str):
 
 #: Options of :func:`synthesize` a search may set (``--synth NAME=VALUE``), with their parsers.
 SYNTH_OPTIONS = ("criterion", "delta", "solver", "ellipsoid_in_region", "backend")
+#: The LMI backend of a new search or grid: the batched barrier method, cvxpy/Clarabel for
+#: the points it does not verify (every answer verified either way).  Measured, the demo's
+#: search (seed 0, 360 evaluations, train set, warm compilation cache): 22 s with it against
+#: 125 s with cvxpy alone.  A checkpoint without a backend ran with cvxpy and resumes so.
+DEFAULT_BACKEND = "jax"
+
+
+def new_run_options(options: dict | None) -> dict:
+    """The synthesis options of a new run: ``options`` with the default backend unless given
+    (a resumed run keeps what its checkpoint saved instead)."""
+    return {"backend": DEFAULT_BACKEND, **dict(options or {})}
 
 
 def check_synth_options(options: dict) -> dict:

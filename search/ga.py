@@ -34,7 +34,7 @@ from jaxsusp.errors import InputError
 
 from .checkpoint import load_checkpoint, records_table, save_checkpoint, write_csv
 from .evaluate import (OBJECTIVE_SETS, OK, Envelope, EvalSetup, check_synth_options, evaluate_points,
-                       objectives, synthesize)
+                       new_run_options, objectives, synthesize)
 from .executors import DEFAULT_TIME_LIMIT, SolvePool
 
 EPS_BOUNDS = (0.01, 0.99)  #: default ε range of the GA
@@ -60,7 +60,8 @@ class SearchConfig:
     envelope: Envelope = field(default_factory=Envelope)
     dt: float = 1e-3  #: metric sample interval [s]
     stiff: str = "flag"  #: too-stiff designs: ``flag`` (ranked last) or ``implicit`` (ROS2 path)
-    synth_options: dict = field(default_factory=dict)  #: keyword arguments of the synthesis
+    #: keyword arguments of the synthesis (a new run's: the default LMI backend, jax)
+    synth_options: dict = field(default_factory=lambda: new_run_options({}))
     time_limit: float = DEFAULT_TIME_LIMIT  #: per solve [s]
 
     def check(self) -> "SearchConfig":
@@ -104,6 +105,7 @@ class SearchConfig:
         for k in ("eps_bounds", "log_rho_bounds", "delta_bounds"):
             d[k] = tuple(d[k])
         d["envelope"] = Envelope(**d["envelope"])
+        d.setdefault("synth_options", {})  # saved before backends: it ran with cvxpy
         return SearchConfig(**d)
 
 

@@ -6,6 +6,8 @@ processes can unpickle them) on a 0.5 s horizon; the real LMI synthesis has its 
 
 from __future__ import annotations
 
+import csv
+import io
 import math
 import os
 import time
@@ -221,6 +223,24 @@ def test_cli_search_end_to_end_with_the_real_synthesis(tmp_path, capsys):
     meta = json.loads((out / "metadata.json").read_text())
     assert meta["seed"] == 0 and meta["versions"]["pymoo"]
     assert main(argv) == 2  # the directory holds a run now
+    # A new run solves with the batched JAX backend by default, and the records say who answered.
+    assert json.loads((out / "checkpoint.json").read_text())["config"]["synth_options"]["backend"] == "jax"
+    rows = list(csv.DictReader(io.StringIO((out / "designs.csv").read_text())))
+    solvers = {r["solver"] for r in rows if r["status"] != "infeasible"}
+    assert solvers <= {"JAX", "CLARABEL", "SCS", ""} and solvers & {"JAX", "CLARABEL", "SCS"}
+
+
+def test_a_new_run_defaults_to_the_jax_backend_and_an_old_checkpoint_keeps_cvxpy():
+    from dataclasses import asdict
+
+    from search.evaluate import new_run_options
+
+    assert SearchConfig().synth_options == {"backend": "jax"}
+    assert new_run_options({"backend": "cvxpy", "delta": 0.2}) == {"backend": "cvxpy", "delta": 0.2}
+    saved = asdict(SearchConfig(synth_options={}))  # what a checkpoint of an older version holds
+    assert SearchConfig.from_dict(saved).check().synth_options == {}
+    del saved["synth_options"]
+    assert SearchConfig.from_dict(saved).synth_options == {}
 
 
 @pytest.mark.parametrize("content", ["{not json", '{"version": 1}', '{"version": 2, "config": {}, "records": [], "generation": "x", "algorithm": {}}',
