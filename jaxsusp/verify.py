@@ -129,9 +129,9 @@ def hinf_norms(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1
     residues r = (C V)ᵀ ∘ (V⁻¹ B) (numpy eig of each loop): 6 complex divisions per (loop, ω)
     instead of a complex 6×6 solve (measured on the 1200 frozen loops of 200 verified designs:
     0.18 s against 1.36 s, the same norms to 2e-15; κ(V) was 5e6 median, 9e7 max).  It is trusted per loop only where it is accurate: κ(V) ≤ :data:`MODAL_MAX_COND`
-    and, at the loop's peak frequency ω*, the modal value agrees with a direct solve of
-    (jω*I − A)x = B to :data:`MODAL_RTOL`; the value reported is that direct |G(jω*)| (a true
-    sample, so still a lower bound).  Any other loop is swept again by direct solves on the
+    and, at each of the four zoomed peaks, the modal value agrees with a direct solve of
+    (jωI − A)x = B to :data:`MODAL_RTOL` of the peak; the value reported is the largest of those
+    direct |G(jω)| (true samples, so still a lower bound).  Any other loop is swept again by direct solves on the
     same grid (:func:`hinf_norms_direct`, the previous implementation).
     """
     A = np.asarray(A, dtype=float)
@@ -145,11 +145,14 @@ def hinf_norms(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1
         Vs = np.where((cond <= MODAL_MAX_COND)[:, None, None], V, np.eye(n))  # others: direct
         vb = np.linalg.solve(Vs, np.broadcast_to(B.astype(complex), (N * L,) + B.shape))[..., 0]
         r = (C @ Vs)[:, 0, :] * vb  # (N·L, n) residues
-        best, wstar = _sweep(lambda ww: _gain_modal(lam, r, ww), w, size)
-        direct = _gain(A2, B, C, wstar[:, None])[:, 0]
-        good = (np.isfinite(best) & np.isfinite(direct) & (cond <= MODAL_MAX_COND)
-                & (np.abs(best - direct) <= MODAL_RTOL * direct))
-    best = np.where(good, direct, best)
+        best, _, peaks = _sweep(lambda ww: _gain_modal(lam, r, ww), w, size)
+        # Checked by direct solves at every zoom's peak, not the top one alone: where the
+        # modal values err at the true peak, a lower peak elsewhere may agree and win.
+        modal, direct = _gain_modal(lam, r, peaks), _gain(A2, B, C, peaks)
+        top = direct.max(axis=1)
+        good = (np.all(np.isfinite(modal) & np.isfinite(direct), axis=1) & (cond <= MODAL_MAX_COND)
+                & np.all(np.abs(modal - direct) <= MODAL_RTOL * top[:, None], axis=1))
+    best = np.where(good, top, best)
     if not good.all():
         bad = ~good
         best[bad] = _sweep(lambda ww: _gain(A2[bad], B, C, ww), w[bad], size[bad])[0]
@@ -157,8 +160,10 @@ def hinf_norms(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1
     return best.reshape(N, L)
 
 
-#: The modal sweep is trusted for a loop whose eigenvector matrix has κ(V) at most this (its
-#: residues then carry relative errors ~κ·2e-16 ≤ 2e-8, far below HINF_RTOL).
+#: The modal sweep is trusted for a loop whose eigenvector matrix has κ(V) at most this, and
+#: only where the direct re-check at its peaks agrees: near-defective loops below this bound
+#: can still err by ~κ²·2e-16 through cancelling residues (found in review: 6.6e-5 of the peak
+#: at κ 1e6–1e8 on constructed loops; the real frozen loops had 7e-15 to 4e-13).
 MODAL_MAX_COND = 1e8
 #: ... and whose modal |G(jω*)| at the peak agrees with a direct solve to this (relative).
 MODAL_RTOL = 1e-9
@@ -199,17 +204,20 @@ def _grids(lam, n_grid, w_min, w_max):
 def _sweep(gain, w, size):
     """Max of gain over each row's grid w (K, m) (NaN padding never wins), zoomed three times
     on 16-point sub-grids around each row's four largest grid values.  ``gain(w)`` (K, m') →
-    (K, m').  Returns (best (K,), the ω where it was found (K,))."""
+    (K, m').  Returns (best (K,), the ω where it was found (K,), and the ω where each of the
+    four zooms peaked (K, 4))."""
     K = w.shape[0]
     r = np.arange(K)
     g = np.where(np.isnan(w), -np.inf, gain(np.nan_to_num(w)))
     j0 = g.argmax(axis=1)
     best, wbest = g[r, j0], w[r, j0]
     order = np.argsort(g, axis=1)
+    peaks = np.empty((K, 4))
     for k in range(4):  # zoom around each loop's k-th largest grid value
         idx = order[:, -1 - k]
         a = w[r, np.maximum(idx - 1, 0)]
         b = w[r, np.minimum(idx + 1, size - 1)]
+        ktop, kw = g[r, idx], w[r, idx]
         for _ in range(3):
             sub = a[:, None] + (b - a)[:, None] * np.linspace(0.0, 1.0, 16)[None]
             gs = gain(sub)
@@ -217,8 +225,11 @@ def _sweep(gain, w, size):
             top = gs[r, j]
             better = top > best
             best, wbest = np.where(better, top, best), np.where(better, sub[r, j], wbest)
+            kbetter = top > ktop
+            ktop, kw = np.where(kbetter, top, ktop), np.where(kbetter, sub[r, j], kw)
             a, b = sub[r, np.maximum(j - 1, 0)], sub[r, np.minimum(j + 1, 15)]
-    return best, wbest
+        peaks[:, k] = kw
+    return best, wbest, peaks
 
 
 def _gain_modal(lam, res, w):
@@ -349,7 +360,7 @@ def _verify_many(A_list, B1, B2, C, ulim, Q, K, Y, mu, gamma, eps, rho, check_hi
             hinf[stable] = hinf_norms(_frozen_stack(A_list, B2, Ks[stable], eps[stable]),
                                       B1, C).max(axis=1)
             for j in np.flatnonzero(stable):
-                if hinf[j] > gamma[j] * (1.0 + HINF_RTOL):  # a sweep can only reject
+                if not hinf[j] <= gamma[j] * (1.0 + HINF_RTOL):  # a sweep can only reject (NaN too)
                     reasons[j].append(f"swept H-inf norm {hinf[j]:.6g} exceeds gamma "
                                       f"{gamma[j]:.6g}")
     out = []

@@ -320,3 +320,39 @@ def test_modal_sweep_of_a_defective_loop():
     B, C = np.ones((6, 1)), np.ones((1, 6))
     np.testing.assert_allclose(hinf_norms(J[None, None], B, C),
                                hinf_norms_direct(J[None, None], B, C), rtol=1e-12)
+
+
+def _two_near_equal_resonances(trial: int = 1890, seed: int = 11):
+    """A stable loop with two resonances of almost equal height, one of them a nearly defective
+    pair (κ(V) ~ 1e8, under MODAL_MAX_COND), mixed by a random similarity: the case where the
+    modal values err at the true peak while agreeing with a direct solve at the lower one."""
+    from jaxsusp.verify import hinf_norms_direct
+
+    rng = np.random.default_rng(seed)
+    for t in range(trial + 1):
+        a1, w1 = 10 ** rng.uniform(-3, -1.5), 10 ** rng.uniform(0, 2)
+        dl, c = 10 ** rng.uniform(-8, -5), 10 ** rng.uniform(0, 3)
+        a2, f2 = 10 ** rng.uniform(-3, -1.5), 10 ** rng.uniform(0.3, 1)
+        B, C = rng.normal(size=(6, 1)), rng.normal(size=(1, 6))
+        x, S = 10 ** rng.uniform(-7, -3), np.eye(6) + 0.3 * rng.normal(size=(6, 6))
+    blk = lambda a, w: np.array([[-a, w], [-w, -a]])  # noqa: E731
+    A = np.zeros((6, 6))
+    A[:2, :2], A[2:4, 2:4], A[:2, 2:4], A[4:, 4:] = blk(a1, w1), blk(a1 + dl, w1), c * np.eye(2), blk(a2, w1 * f2)
+    B1, B2 = B.copy(), B.copy()
+    B1[4:], B2[:4] = 0, 0
+    p1, p2 = (hinf_norms_direct(A[None, None], b, C)[0, 0] for b in (B1, B2))
+    B2 *= (1 - x) * p1 / p2  # the second resonance just below the first
+    Si = np.linalg.inv(S)
+    return S @ A @ Si, S @ (B1 + B2), C @ Si
+
+
+def test_modal_sweep_rechecks_every_zoomed_peak():
+    """Found in review: checked at its own argmax only, the modal sweep returned 4.2e-6 below
+    the direct sweep on this loop (more than HINF_RTOL), which could accept a design the
+    direct sweep rejects.  Re-checked at each zoom's peak, it agrees to 1e-8."""
+    from jaxsusp.verify import HINF_RTOL, hinf_norms, hinf_norms_direct
+
+    A, B, C = _two_near_equal_resonances()
+    assert np.linalg.eigvals(A).real.max() < 0 and np.linalg.cond(np.linalg.eig(A)[1]) < 1e8
+    modal, direct = hinf_norms(A[None, None], B, C)[0, 0], hinf_norms_direct(A[None, None], B, C)[0, 0]
+    assert abs(modal - direct) <= 1e-8 * direct < HINF_RTOL * direct
