@@ -63,8 +63,10 @@ def configure(x64: bool = True, host_devices: int | None = None,
     number of usable cores).  It only takes effect before JAX's backend starts (before the
     first array is created); afterwards a differing request warns and changes nothing.
     ``compilation_cache``: a directory for compiled programs, or ``"off"`` (default:
-    ``JAXSUSP_COMPILATION_CACHE``, else :func:`default_cache_dir`).  A directory that cannot be
-    created leaves the cache off, with a warning: it only saves time.
+    ``JAXSUSP_COMPILATION_CACHE``, else a ``JAX_COMPILATION_CACHE_DIR`` already set, else
+    :func:`default_cache_dir`).  A directory that cannot be created leaves the cache off, with
+    a warning: it only saves time.  JAX opens the cache at its first compilation, so a later
+    call that names another directory (or ``off``) changes nothing in this process.
     Idempotent.  On a GPU the device count is the GPUs' and this flag is inert.
     """
     if host_devices is None:
@@ -91,12 +93,14 @@ def configure(x64: bool = True, host_devices: int | None = None,
 
     jax.config.update("jax_enable_x64", bool(x64))
     cache = _cache_dir(compilation_cache)
+    # The environment carries the setting into worker processes, which import JAX afresh.
     if cache is not None:
-        # The environment carries the setting into worker processes, which import JAX afresh.
         os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
         os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(_CACHE_MIN_COMPILE_S)
-        jax.config.update("jax_compilation_cache_dir", cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", _CACHE_MIN_COMPILE_S)
+    else:
+        os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+    jax.config.update("jax_compilation_cache_dir", cache)
     return {"x64": bool(jax.config.jax_enable_x64), "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "compilation_cache": cache}
 
@@ -110,7 +114,9 @@ def default_cache_dir() -> str:
 def _cache_dir(request) -> str | None:
     """The cache directory in force (created), or None when off or not creatable."""
     if request is None:
-        request = os.environ.get("JAXSUSP_COMPILATION_CACHE", default_cache_dir())
+        request = os.environ.get("JAXSUSP_COMPILATION_CACHE")
+    if request is None:  # a user's own JAX_COMPILATION_CACHE_DIR is kept
+        request = os.environ.get("JAX_COMPILATION_CACHE_DIR") or default_cache_dir()
     if str(request).strip().lower() in _OFF:
         return None
     path = os.path.abspath(os.path.expanduser(str(request)))

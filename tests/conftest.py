@@ -3,6 +3,10 @@ import sys
 
 import jaxsusp
 
+# The suite's compiled programs are cached in the checkout, not in the user's cache (and
+# reused by the next run of the suite there; subprocesses inherit the variable).
+os.environ.setdefault("JAXSUSP_COMPILATION_CACHE",
+                      os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".pytest_cache", "xla"))
 # Before any array exists: float64, and one XLA host device per core (as the CLI does).
 jaxsusp.configure()
 import pytest

@@ -66,6 +66,14 @@ def test_a_cache_that_cannot_be_created_warns_and_stays_off(tmp_path):
     assert any("cannot be created" in str(w.message) for w in caught)
 
 
+def test_a_users_own_jax_cache_directory_is_kept(monkeypatch, tmp_path):
+    monkeypatch.delenv("JAXSUSP_COMPILATION_CACHE", raising=False)
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
+    assert _cache_dir(None) == str(tmp_path / "mine")
+    monkeypatch.setenv("JAXSUSP_COMPILATION_CACHE", "off")
+    assert _cache_dir(None) is None
+
+
 def test_the_default_cache_follows_xdg_cache_home(monkeypatch, tmp_path):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     assert default_cache_dir() == os.path.join(str(tmp_path), "jaxsusp", "xla")
