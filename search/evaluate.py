@@ -136,6 +136,9 @@ def check_synth_options(options: dict) -> dict:
             if text not in ("true", "false", "1", "0", "1.0", "0.0"):
                 raise InputError(f"ellipsoid_in_region must be true or false; got {value!r}")
             out[name] = text in ("true", "1", "1.0")
+    if out.get("backend") == "jax" and out.get("solver", "auto") != "auto":
+        raise InputError(f"solver {out['solver']} with backend jax would skip the JAX method: "
+                         f"use solver=auto, or backend=cvxpy with solver={out['solver']}")
     return out
 
 
@@ -207,7 +210,7 @@ def _record_from_solve(point, solved) -> dict:
         return rec
     rec["gamma"] = float(solved.get("gamma", math.nan))
     rec["solve_time"] = float(solved.get("solve_time", math.nan))
-    rec["solver"] = str(solved.get("solver", ""))  # who solved the kept design (jax, CLARABEL, ...)
+    rec["solver"] = str(solved.get("solver", ""))  # who answered for the kept design: JAX, CLARABEL or SCS
     g = solved.get("guaranteed_road_energy")
     rec["guaranteed_road_energy"] = math.nan if g is None else float(g)
     rec["ellipsoid_in_ts_region"] = solved.get("ellipsoid_in_ts_region")

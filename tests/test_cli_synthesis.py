@@ -124,6 +124,8 @@ def test_certify_text_output(capsys, tmp_path):
     ["design", "--eps", "0.5", "--rho", "1e-5", "--delta", "-0.1"],
     ["design", "--eps", "0.5"],
     ["design", "--eps", "0.5", "--rho", "1e-5", "--backend", "julia"],
+    ["design", "--eps", "0.5", "--rho", "1e-5", "--backend", "jax", "--solver", "clarabel"],
+    ["certify", "--gains", "paper24", "--eps", "0.5", "--rho", "1e-5", "--backend", "jax", "--solver", "scs"],
     ["certify", "--gains", "paper99", "--eps", "0.5", "--rho", "1e-5"],
     ["certify", "--gains", "paper24", "--eps", "0.5", "--rho", "0"],
 ])
