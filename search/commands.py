@@ -73,6 +73,12 @@ def register_search(sub) -> None:
     p.set_defaults(func=run_search_cmd)
 
 
+#: Cells per grid chunk (solved, simulated, checkpointed together).  Measured, 40 × 40 with the
+#: JAX backend, warm cache: 97.6 s wall with chunks of 200, 70.4 s with 800 (each chunk's
+#: groups of alike designs are batches of their own: fewer, larger calls).
+GRID_CHUNK = 800
+
+
 def register_grid(sub) -> None:
     p = sub.add_parser("grid", help="design-space heat map over eps x log10 rho_p")
     p.add_argument("--n-eps", type=number_type("--n-eps", lo=1, hi=1000, integer=True), default=40)
@@ -83,8 +89,8 @@ def register_grid(sub) -> None:
                    help="stage-2 gamma budget of every cell (default: the synthesis default)")
     p.add_argument("--search", metavar="DIR", help="overlay the Pareto set of this search run")
     p.add_argument("--out", metavar="DIR", help="output directory (default results/grid)")
-    p.add_argument("--chunk", type=number_type("--chunk", lo=1, hi=100000, integer=True), default=200,
-                   help="cells solved and simulated between checkpoints (default 200)")
+    p.add_argument("--chunk", type=number_type("--chunk", lo=1, hi=100000, integer=True), default=GRID_CHUNK,
+                   help=f"cells solved and simulated between checkpoints (default {GRID_CHUNK})")
     p.add_argument("--resume", metavar="DIR", help="continue the grid checkpointed in DIR")
     p.add_argument("--overwrite", action="store_true", help="start afresh in a DIR that holds a grid")
     _common(p)

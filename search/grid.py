@@ -50,7 +50,7 @@ def grid_points(eps: np.ndarray, log_rho: np.ndarray) -> np.ndarray:
 
 
 def run_grid(eps, log_rho, pool: SolvePool, setup: EvalSetup, out_csv: str | Path | None = None,
-             synth=synthesize, options: dict | None = None, chunk: int = 200, on_solved=None,
+             synth=synthesize, options: dict | None = None, chunk: int = 800, on_solved=None,
              done: list[dict] | None = None, on_chunk=None) -> list[dict]:
     """Records of every grid point, in :func:`grid_points` order; ``grid.csv`` after each chunk.
 
