@@ -310,8 +310,15 @@ def certificate_section(chosen: dict | None, metrics: dict, run_dir: Path, kind:
     from jaxsusp.synthesis import certify
 
     c = certify(chosen["K"][0], chosen["K"][1], chosen["eps"], chosen["rho"])
+    recorded = chosen.get("gamma")
+    if c.feasible and recorded is not None and c.gamma > recorded:
+        # The design's own certificate is feasible for certify's problem, so Clarabel stopped
+        # short (seen: 12.298 against a JAX design's 12.245); the JAX backend is asked too.
+        alt = certify(chosen["K"][0], chosen["K"][1], chosen["eps"], chosen["rho"], backend="jax")
+        c = alt if alt.feasible and alt.gamma < c.gamma else c
     d = c.as_dict()
-    rows = [["certified (eigenvalues of the assembled LMIs checked)", c.feasible], ["ε", chosen["eps"]],
+    rows = [["certified (eigenvalues of the assembled LMIs checked)", c.feasible],
+            ["certified by", d.get("solver")], ["ε", chosen["eps"]],
             ["ρ_p", chosen["rho"]],
             ["γ: smallest L2 gain (w to sprung acceleration) the LMIs certify for these gains",
              d.get("gamma") if c.feasible else None]]

@@ -163,8 +163,14 @@ def test_demo_with_a_short_search(tmp_path):
         row = next(r for r in csv.DictReader(fh) if float(r["eps"]) == b["eps"] and float(r["rho"]) == b["rho"])
     K_row = [[float(row[f"K{i}_{j}"]) for j in range(1, 7)] for i in (1, 2)]
     np.testing.assert_allclose(K, np.array(K_row), rtol=1e-12)
-    c = certify(K[0], K[1], b["eps"], b["rho"])
+    c = certify(K[0], K[1], b["eps"], b["rho"])  # what the demo prints
     check_independently(c)
-    assert c.gamma <= b["gamma"] * (1 + 1e-4)
     assert f"certified=True, gamma={c.gamma:.4g}" in r.stdout
+    # The design's own certificate is a feasible point of certify's problem, so the least γ
+    # certify finds is at most the design's, found by the backend that solved the design
+    # (Clarabel stopped 0.4 % above it on a JAX design, "optimal": 12.298 against the
+    # design's 12.245; the JAX backend found 12.195).
+    own = c if row["solver"] != "JAX" else certify(K[0], K[1], b["eps"], b["rho"], backend="jax")
+    check_independently(own)
+    assert own.gamma <= b["gamma"] * (1 + 1e-4)
     assert (tmp_path / "results" / "demo" / "time_histories.png").read_bytes()[:4] == b"\x89PNG"

@@ -29,7 +29,8 @@ from jaxsusp.cli import main
 from jaxsusp.io import LOCK_NAME, TEMP_SUFFIX, run_lock
 
 SCENARIOS = str(Path(__file__).parent / "data" / "short_scenarios.json")
-SEARCH = ["search", "--generations", "3", "--population", "4", "--seed", "3", "--scenarios", SCENARIOS,
+# Seed 0: a run that ranks designs (and writes best.json) with the default JAX backend.
+SEARCH = ["search", "--generations", "3", "--population", "4", "--seed", "0", "--scenarios", SCENARIOS,
           "--validation", SCENARIOS, "--workers", "1", "--json"]
 TUNE = ["tune", "--from", "paper24", "--eps", "0.516", "--rho", "3.98e-5", "--steps", "4", "--roads", "paper",
         "--duration", "0.2", "--objective", "rms", "--validation", SCENARIOS, "--no-progress", "--json"]

@@ -65,7 +65,7 @@ class Page(HTMLParser):
 def search_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("search")
     rc = main(["search", "--population", "4", "--generations", "1", "--scenarios", SCENARIOS, "--validation",
-               SCENARIOS, "--out", str(out), "--workers", "1", "--seed", "3", "--json"])
+               SCENARIOS, "--out", str(out), "--workers", "1", "--seed", "0", "--json"])  # ranks 3
     assert rc == 0
     return out
 
