@@ -412,14 +412,15 @@ def design_many(eps, rho, criterion: str = DEFAULT_CRITERION, delta=DEFAULT_DELT
     ``backend="jax"`` solves each stage of the whole batch with the batched barrier method
     (:mod:`jaxsusp.lmi_ipm`), then cvxpy/Clarabel for the points it did not verify.
     """
-    _check_backend_solver(backend, solver)
+    check_backend_solver(backend, solver)
     return _cached(DesignProblem, p, scaling, backend).design_many(
         eps, rho, criterion, delta, solver, ellipsoid_in_region=ellipsoid_in_region)
 
 
-def _check_backend_solver(backend: str, solver: str) -> None:
-    """The JAX backend's ladder starts with its own method and only under ``solver="auto"``:
-    a named cvxpy solver with it would silently skip the backend asked for."""
+def check_backend_solver(backend: str, solver: str) -> None:
+    """:class:`InputError` for a named cvxpy solver with ``backend="jax"``: the JAX backend's
+    ladder starts with its own method only under ``solver="auto"``, so the pair would silently
+    skip the backend asked for."""
     if backend == "jax" and str(solver).lower() not in ("auto", "none"):
         raise InputError(f"backend jax solves with its own method, then cvxpy's ladder: use solver auto "
                          f"(or backend cvxpy with solver {str(solver).lower()})")
@@ -428,5 +429,5 @@ def _check_backend_solver(backend: str, solver: str) -> None:
 def certify(K1, K2, eps: float, rho: float, p: PlantParams | None = None, scaling=None,
             solver: str = "auto", backend: str = "cvxpy") -> DesignResult:
     """Certify fixed gains K1, K2 (6 numbers each) at (ε, ρ_p): ``.feasible`` and ``.gamma``."""
-    _check_backend_solver(backend, solver)
+    check_backend_solver(backend, solver)
     return _cached(CertifyProblem, p, scaling, backend).certify(K1, K2, eps, rho, solver)

@@ -92,9 +92,9 @@ def _scenario_set(spec: str):
 #: Options of :func:`synthesize` a search may set (``--synth NAME=VALUE``), with their parsers.
 SYNTH_OPTIONS = ("criterion", "delta", "solver", "ellipsoid_in_region", "backend")
 #: The LMI backend of a new search or grid: the batched barrier method, cvxpy/Clarabel for
-#: the points it does not verify (every answer verified either way).  Measured, the demo's
-#: search (seed 0, 360 evaluations, train set, warm compilation cache): 22 s with it against
-#: 125 s with cvxpy alone.  A checkpoint without a backend ran with cvxpy and resumes so.
+#: the points it does not verify (every answer verified either way).  Measured in one sitting,
+#: the demo's search (seed 0, 360 evaluations, train set): 33 s with it (warm compilation
+#: cache; 73 s with an empty one) against 132 s with cvxpy alone.  A checkpoint without a backend ran with cvxpy and resumes so.
 DEFAULT_BACKEND = "jax"
 
 
@@ -109,7 +109,7 @@ def check_synth_options(options: dict) -> dict:
     before any solve (otherwise every evaluation of a run would fail the same way)."""
     from jaxsusp.errors import InputError
     from jaxsusp.parsing import parse_number
-    from jaxsusp.synthesis import CRITERIA
+    from jaxsusp.synthesis import CRITERIA, check_backend_solver
 
     out = {}
     for name, value in (options or {}).items():
@@ -136,9 +136,7 @@ def check_synth_options(options: dict) -> dict:
             if text not in ("true", "false", "1", "0", "1.0", "0.0"):
                 raise InputError(f"ellipsoid_in_region must be true or false; got {value!r}")
             out[name] = text in ("true", "1", "1.0")
-    if out.get("backend") == "jax" and out.get("solver", "auto") != "auto":
-        raise InputError(f"solver {out['solver']} with backend jax would skip the JAX method: "
-                         f"use solver=auto, or backend=cvxpy with solver={out['solver']}")
+    check_backend_solver(out.get("backend", "cvxpy"), out.get("solver", "auto"))
     return out
 
 

@@ -151,7 +151,7 @@ def test_dask_gives_the_local_ranking(uninterrupted):
     ({"objectives": "speed"}, "unknown objectives"),
     ({"synth_options": {"foo": "1"}}, "unknown synthesis option"),
     ({"synth_options": {"criterion": "nope"}}, "criterion"),
-    ({"synth_options": {"backend": "jax", "solver": "scs"}}, "would skip the JAX method"),
+    ({"synth_options": {"backend": "jax", "solver": "scs"}}, "backend jax solves with its own method"),
     ({"time_limit": math.inf}, "time limit"),
 ])
 def test_bad_config_is_input_error(kw, msg):
