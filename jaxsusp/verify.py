@@ -145,7 +145,7 @@ def hinf_norms(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1
         Vs = np.where((cond <= MODAL_MAX_COND)[:, None, None], V, np.eye(n))  # others: direct
         vb = np.linalg.solve(Vs, np.broadcast_to(B.astype(complex), (N * L,) + B.shape))[..., 0]
         r = (C @ Vs)[:, 0, :] * vb  # (N·L, n) residues
-        best, _, peaks = _sweep(lambda ww: _gain_modal(lam, r, ww), w, size)
+        best, peaks = _sweep(lambda ww: _gain_modal(lam, r, ww), w, size)
         # Checked by direct solves at every zoom's peak, not the top one alone: where the
         # modal values err at the true peak, a lower peak elsewhere may agree and win.
         modal, direct = _gain_modal(lam, r, peaks), _gain(A2, B, C, peaks)
@@ -204,13 +204,12 @@ def _grids(lam, n_grid, w_min, w_max):
 def _sweep(gain, w, size):
     """Max of gain over each row's grid w (K, m) (NaN padding never wins), zoomed three times
     on 16-point sub-grids around each row's four largest grid values.  ``gain(w)`` (K, m') →
-    (K, m').  Returns (best (K,), the ω where it was found (K,), and the ω where each of the
-    four zooms peaked (K, 4))."""
+    (K, m').  Returns (best (K,), and the ω where each of the four zooms peaked (K, 4): the
+    best is found at one of them)."""
     K = w.shape[0]
     r = np.arange(K)
     g = np.where(np.isnan(w), -np.inf, gain(np.nan_to_num(w)))
-    j0 = g.argmax(axis=1)
-    best, wbest = g[r, j0], w[r, j0]
+    best = g[r, g.argmax(axis=1)]
     order = np.argsort(g, axis=1)
     peaks = np.empty((K, 4))
     for k in range(4):  # zoom around each loop's k-th largest grid value
@@ -223,13 +222,12 @@ def _sweep(gain, w, size):
             gs = gain(sub)
             j = gs.argmax(axis=1)
             top = gs[r, j]
-            better = top > best
-            best, wbest = np.where(better, top, best), np.where(better, sub[r, j], wbest)
+            best = np.where(top > best, top, best)  # a NaN sample never wins
             kbetter = top > ktop
             ktop, kw = np.where(kbetter, top, ktop), np.where(kbetter, sub[r, j], kw)
             a, b = sub[r, np.maximum(j - 1, 0)], sub[r, np.minimum(j + 1, 15)]
         peaks[:, k] = kw
-    return best, wbest, peaks
+    return best, peaks
 
 
 def _gain_modal(lam, res, w):
