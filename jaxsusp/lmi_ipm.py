@@ -97,67 +97,82 @@ class IPMOptions:
 # One member (vmapped by the caller)
 
 
-def _barrier(Fs, sup, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
-    """The barrier method from the strictly feasible z0; returns (z, status, iterations, f₀).
+def _barrier(Fa, sup, c, G, m, z0, opts: IPMOptions, R1, R2):
+    """Phase 1, then phase 2, in one loop from z0 = (x, s); returns (x, status, steps, f₀).
 
-    Phase 1 (``phase1``): the last coordinate of z is s, the objective is s (c = e_s), the box
-    |z_i| < R on the others is part of the barrier, and the stopping rules are phase 1's.
+    ``Fa``: the blocks with s·I added (the last coordinate of z is s, in every block's
+    support); ``c`` (n+1,): phase 2's linear objective (c₀, c) over x, or None with ``G``:
+    (−log det's tensor, its coordinates).  Phase 1 minimises s with the box |x_i| < R1; at its
+    first iterate with s < 0 the member sets s = 0 (x is strictly feasible: F(x) ≻ −s·I) and
+    goes on as phase 2, over x alone in the box |x_i| < R2, from a new t₀.  One loop, not
+    two: the two phases' bodies compiled as one program took 8.6 s to compile, one of them
+    4.9 s (stage 1, 2-core CPU), and every worker of a search compiles each stage once.
     """
-    R = (opts.box1 if phase1 else opts.box) if R is None else R
-    n = z0.shape[0]
-    box = jnp.append(jnp.ones(n - 1), 0.0) if phase1 else jnp.ones(n)
+    n1 = z0.shape[0]
+    on_x = jnp.append(jnp.ones(n1 - 1), 0.0)  # the box and phase 2 act on x, never on s
+    e_s = 1.0 - on_x
+    c_x = None if c is None else jnp.append(c[1:], 0.0)
 
-    def _room(z):
+    def _room(z, R):
         """R ∓ z on the boxed coordinates, 1 on s (so that s never meets the box)."""
-        return (jnp.where(box > 0, R - z, 1.0), jnp.where(box > 0, R + z, 1.0))
+        return (jnp.where(on_x > 0, R - z, 1.0), jnp.where(on_x > 0, R + z, 1.0))
 
-    def parts(z):
-        """((f₀, ∇f₀, ∇²f₀, W of G), (∇, ∇², all blocks PD, W of the blocks)) at z."""
-        _, g, H, ok, Ws = logdet_terms(Fs, sup, z)
-        if True:
-            u, v = _room(z)
-            g = g + box * (1.0 / u - 1.0 / v)
-            H = H + jnp.diag(box * (1.0 / u**2 + 1.0 / v**2))
-            ok = ok & jnp.all((u > 0) & (v > 0))
+    def parts(z, two, R):
+        """((f₀, ∇f₀, ∇²f₀, W of G), (∇, ∇², all blocks PD, W of the blocks)) at z, for the
+        phase ``two`` (traced bool) is in; in phase 2 the s row and column are inert."""
+        _, g, H, ok, Ws = logdet_terms(Fa, sup, z)
+        u, v = _room(z, R)
+        g = g + on_x * (1.0 / u - 1.0 / v)
+        H = H + jnp.diag(on_x * (1.0 / u**2 + 1.0 / v**2))
+        ok = ok & jnp.all((u > 0) & (v > 0))
+        # phase 2 does not move s: its row and column of H become the identity's, its ∇ 0
+        g = jnp.where(two, g * on_x, g)
+        H = jnp.where(two, H * on_x[:, None] * on_x[None, :] + jnp.diag(e_s), H)
         if G is None:
-            f = (c[1:] @ z + c[0], c[1:], jnp.zeros_like(H), None)
+            cv = jnp.where(two, c_x, e_s)
+            f = (cv @ z + jnp.where(two, c[0], 0.0), cv, jnp.zeros_like(H), None)
         else:
             gv, gg, gH, gok, gW = logdet_terms([G[0][None]], [G[1]], z)
-            f, ok = (gv, gg, gH, gW), ok & gok
+            f = (jnp.where(two, gv, z[-1]), jnp.where(two, gg, e_s),
+                 jnp.where(two, gH, 0.0), gW)
+            ok = ok & (gok | ~two)
         return f, (g, H, ok, Ws)
 
-    def change(z, d, t, fpart, Ws, alphas):
+    def change(z, d, t, fpart, Ws, alphas, two, R):
         """Exact change of t·f₀ + barrier along z + α·d for each α (+inf outside)."""
         out = phi_change(Ws, sup, d, alphas)
-        if True:
-            u, v = (r[None] for r in _room(z))
-            a = alphas[:, None] * d[None] * box[None]
-            ok = jnp.all((a < u) & (-a < v), axis=1)
-            out = out + jnp.where(ok, -jnp.sum(box * (jnp.log1p(-a / u) + jnp.log1p(a / v)),
-                                               axis=1), jnp.inf)
+        u, v = (r[None] for r in _room(z, R))
+        a = alphas[:, None] * d[None] * on_x[None]
+        ok = jnp.all((a < u) & (-a < v), axis=1)
+        out = out + jnp.where(ok, -jnp.sum(on_x * (jnp.log1p(-a / u) + jnp.log1p(a / v)),
+                                           axis=1), jnp.inf)
         if G is None:
-            return out + t * alphas * (c[1:] @ d)
-        return out + t * phi_change(fpart[3], [G[1]], d, alphas)
+            return out + t * alphas * (fpart[1] @ d)
+        return out + t * jnp.where(two, phi_change(fpart[3], [G[1]], d, alphas),
+                                   alphas * d[-1])
 
-    (fv, fg, fH, _), (bg, bH, _, _) = parts(z0)
-    # t₀ minimising the Newton decrement of t·f₀ + barrier at z0 (Boyd & Vandenberghe 11.3.1)
-    a, b = newton_step(bH, fg), newton_step(bH, bg)
-    t0 = jnp.clip(-(fg @ b) / jnp.minimum(fg @ a, -1e-300), 1e-6, 1e6)
-    t0 = jnp.where(jnp.isfinite(t0), t0, 1.0)
-    # ... but, for a linear f₀, no smaller than a start gap m/t₀ of t0_gap·(1 + |f₀|): at the
-    # analytic centre of a wide box phase 1 wandered for 30 steps, and phase 2 then started from
-    # γ² ≈ 8e5.  Not for −log det G: |f₀| says nothing of the distance to the optimum there (at
-    # (0.3, 1e-4) that rule forced t₀ = 450 at log det Q̃ 23.7, 12 below the box's optimum, and
-    # centring crept 0.02 a Newton step for 300 steps); there t₀ is capped instead (t0_max_logdet)
-    if G is None:
-        t0 = jnp.maximum(t0, m / (opts.t0_gap * (1.0 + jnp.abs(fv))))
-    else:
-        t0 = jnp.minimum(t0, opts.t0_max_logdet)
+    def t_start(fv, fg, bg, bH, two):
+        """t₀ minimising the Newton decrement of t·f₀ + barrier (Boyd & Vandenberghe 11.3.1)."""
+        a, b = newton_step(bH, fg), newton_step(bH, bg)
+        t0 = jnp.clip(-(fg @ b) / jnp.minimum(fg @ a, -1e-300), 1e-6, 1e6)
+        t0 = jnp.where(jnp.isfinite(t0), t0, 1.0)
+        # ... but, for a linear f₀, no smaller than a start gap m/t₀ of t0_gap·(1 + |f₀|): at
+        # the analytic centre of a wide box phase 1 wandered for 30 steps, and phase 2 then
+        # started from γ² ≈ 8e5.  Not for −log det G: |f₀| says nothing of the distance to the
+        # optimum there (at (0.3, 1e-4) that rule forced t₀ = 450 at log det Q̃ 23.7, 12 below
+        # the box's optimum, and centring crept 0.02 a Newton step for 300 steps); there t₀ is
+        # capped instead (t0_max_logdet)
+        by_gap = jnp.maximum(t0, m / (opts.t0_gap * (1.0 + jnp.abs(fv))))
+        if G is None:
+            return by_gap
+        return jnp.where(two, jnp.minimum(t0, opts.t0_max_logdet), by_gap)
 
     def body(state):
-        z, t, it, _ = state
-        fpart, (bg, bH, ok, Ws) = parts(z)
+        z, t, it, itp, _, two, fresh = state
+        R = jnp.where(two, R2, R1)
+        fpart, (bg, bH, ok, Ws) = parts(z, two, R)
         fv, fg, fH = fpart[:3]
+        t = jnp.where(fresh, t_start(fv, fg, bg, bH, two), t)
         if G is None:  # H does not depend on t: one factorisation for both t (d = t·a + b)
             ab = newton_step(bH, jnp.stack([fg, bg], 1))
             step = lambda t: t * ab[:, 0] + ab[:, 1]  # noqa: E731
@@ -167,37 +182,46 @@ def _barrier(Fs, sup, c, G, m, z0, opts: IPMOptions, phase1: bool, R=None):
         gap = m / t
         dec2 = -(t * fg + bg) @ d
         centred = dec2 < opts.center
-        if phase1:
-            new = jnp.where(z[-1] < 0.0, OPTIMAL,
-                            jnp.where(centred & (z[-1] - 2.0 * gap > 0.0), INFEASIBLE, RUNNING))
-        else:
-            new = jnp.where((dec2 < opts.center_final) & (gap <= opts.tol * (1.0 + jnp.abs(fv))),
-                            OPTIMAL, RUNNING)
+        new = jnp.where(
+            two,
+            jnp.where((dec2 < opts.center_final) & (gap <= opts.tol * (1.0 + jnp.abs(fv))),
+                      OPTIMAL, RUNNING),
+            jnp.where(z[-1] < 0.0, OPTIMAL,
+                      jnp.where(centred & (z[-1] - 2.0 * gap > 0.0), INFEASIBLE, RUNNING)))
         t = jnp.where(centred & (new == RUNNING), t * opts.mu, t)
         gr = t * fg + bg
         d = step(t)
         lam = jnp.sqrt(jnp.maximum(-gr @ d, 0.0))
         alphas = jnp.append(jnp.array(ALPHAS), 1.0 / (1.0 + lam))
-        dphi = change(z, d, t, fpart, Ws, alphas)
+        dphi = change(z, d, t, fpart, Ws, alphas, two, R)
         alpha = alphas[jnp.argmin(jnp.where(jnp.isfinite(dphi), dphi, jnp.inf))]
         finite = ok & jnp.isfinite(lam) & jnp.all(jnp.isfinite(d)) & jnp.isfinite(fv)
         new = jnp.where(finite, new, FAILED)
-        z = jnp.where(new == RUNNING, z + alpha * d, z)
         if opts.debug:
             jax.debug.print("{p} it {i} t {t:.3e} f0 {f:.8e} lam {l:.3e} alpha {a:.3f} s {s:.3e} "
-                            "st {st} imax {k} dmax {dm:.3e} zk {zk:.3e}", p=int(phase1), i=it, t=t,
+                            "st {st} imax {k} dmax {dm:.3e} zk {zk:.3e}", p=two, i=it, t=t,
                             f=fv, l=lam, a=alpha, s=z[-1], st=new, k=jnp.argmax(jnp.abs(d)),
                             dm=jnp.max(jnp.abs(alpha * d)), zk=z[jnp.argmax(jnp.abs(d))])
-        return z, t, it + 1, new.astype(jnp.int32)
+        z = jnp.where(new == RUNNING, z + alpha * d, z)
+        # phase 1 found a strictly feasible x: phase 2 begins there, with s = 0
+        switch = ~two & (new == OPTIMAL)
+        z = jnp.where(switch, z * on_x, z)
+        new = jnp.where(switch, RUNNING, new)
+        itp = jnp.where(switch, 0, itp + 1)
+        return z, t, it + 1, itp, new.astype(jnp.int32), two | switch, switch
 
     def cond(state):
-        return (state[3] == RUNNING) & (state[2] < opts.max_iter)
+        return (state[4] == RUNNING) & (state[3] < opts.max_iter)
 
     ok0 = jnp.all(jnp.isfinite(z0))
-    state = (jnp.where(ok0, z0, 0.0), t0, jnp.int32(0),
-             jnp.where(ok0, RUNNING, FAILED).astype(jnp.int32))
-    z, _, it, status = jax.lax.while_loop(cond, body, state)
-    return z, jnp.where(status == RUNNING, FAILED, status), it, parts(z)[0][0]
+    z0 = jnp.where(ok0, z0, 0.0)
+    no = jnp.array(False)
+    state = (z0, jnp.float64(1.0), jnp.int32(0), jnp.int32(0),
+             jnp.where(ok0, RUNNING, FAILED).astype(jnp.int32), no, jnp.array(True))
+    z, _, it, _, status, two, _ = jax.lax.while_loop(cond, body, state)
+    status = jnp.where((status == RUNNING) | ((status == OPTIMAL) & ~two), FAILED, status)
+    f0 = parts(z, jnp.array(True), R2)[0][0]
+    return z[:-1], status, it, f0
 
 
 def _solve(groups, sup, c, G, phat, start, m: int, opts: IPMOptions):
@@ -215,23 +239,20 @@ def _solve(groups, sup, c, G, phat, start, m: int, opts: IPMOptions):
     finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in Fs + [cm]
                                 + ([] if Gm is None else [Gm])]))
     Fs = [jnp.where(finite, F, 0.0) for F in Fs]
-    # phase 1 on z = (x, s): every block gets + s·I; start x = 0, s above every block's Gershgorin bound
+    # z = (x, s): every block gets + s·I; start x = 0, s above every block's Gershgorin bound
     Fa = [jnp.concatenate([F, jnp.broadcast_to(jnp.eye(F.shape[-1]), (F.shape[0], 1)
                                                + F.shape[-2:])], 1) for F in Fs]
     sup_a = tuple(tuple(i) + (n,) for i in sup)
     s0 = 1.0 + jnp.maximum(0.0, -jnp.min(jnp.array([jnp.min(gershgorin(F[:, 0])) for F in Fs])))
-    e_s = jnp.zeros(n + 2).at[-1].set(1.0)
     xs = jnp.where(jnp.isfinite(start), start, 0.0)
     box2 = opts.box if G is None or opts.box_logdet is None else opts.box_logdet
     use = (jnp.all(jnp.isfinite(start)) & jnp.all(jnp.abs(xs) < box2)
            & jnp.all(jnp.array([jnp.all(is_pd(chol(M))) for M in blocks_at(Fs, sup, xs)])))
     z0 = jnp.where(use, jnp.append(xs, -1e-300), jnp.append(jnp.zeros(n), s0))
-    z1, st1, it1, _ = _barrier(Fa, sup_a, e_s, None, m + 2 * n, z0, opts, True,
-                               jnp.where(use, box2, opts.box1))
-    x, st2, it2, f0 = _barrier(Fs, sup, cm, None if G is None else (Gm, G[1]), m + 2 * n,
-                               z1[:-1], opts, False, box2)
-    status = jnp.where(st1 == OPTIMAL, st2, st1)
-    return x, jnp.where(finite, status, FAILED), it1 + jnp.where(st1 == OPTIMAL, it2, 0), f0
+    x, status, it, f0 = _barrier(Fa, sup_a, None if G is not None else cm,
+                                 None if G is None else (Gm, G[1]), m + 2 * n, z0, opts,
+                                 jnp.where(use, box2, opts.box1), box2)
+    return x, jnp.where(finite, status, FAILED), it, f0
 
 
 # ---------------------------------------------------------------------------------------------
