@@ -1,7 +1,7 @@
 """Benchmark: design-simulations per second, batched JAX vs scipy solve_ivp one at a time.
 
-5 s of road (25), float64.  Gain sets: paper24 scaled by a factor in [0.9, 1.1] with 0.2 %
-element-wise noise (seeded); paper24 sits close to its stability margin, and ±2 %
+5 s of road (25), float64 unless ``--dtype float32``.  Gain sets: paper24 scaled by a factor
+in [0.9, 1.1] with 0.2 % element-wise noise (seeded); paper24 sits close to its stability margin, and ±2 %
 element-wise noise makes about 40 % of such sets unstable, which the simulator flags without
 integrating, which would flatter the throughput.  Each row reports the batch's solver
 histogram (members per RK4 substep count / stiff path).  A second table prices each path
@@ -9,10 +9,11 @@ per member against the ordinary (paper24-like) one: paper26-like sets (RK4 at 12
 substeps), paper27-like ones (24 RK4 substeps: the ROS2 path) and stiff sets (spool gain
 ×2000, ROS2 too).  Prints the device and the tables, writes results/bench_sim.json;
 ``--json`` prints one JSON line; ``--quick``: a 0.5 s horizon and small sizes, under 30 s;
+``--dtype float32`` times the single-precision RK4 path of ``simulate_batch`` instead;
 ``--road SPEC`` another road of the road grammar (e.g. ``iso-C:4@8``, 200 sinusoids: the
 search's scenario sets are mostly such roads).
 
-    python experiments/bench_sim.py [--quick] [--json] [--sizes 1 256 4096] [--road paper]
+    python experiments/bench_sim.py [--quick] [--json] [--sizes 1 256 4096] [--road paper] [--dtype float32]
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ def bench_diffrax(p, road, K, duration):
     return timed(lambda: np.asarray(fn(jax.numpy.asarray(K))))
 
 
-def path_costs(p, road, duration, n: int) -> dict:
+def path_costs(p, road, duration, n: int, dtype: str = "float64") -> dict:
     """Seconds per member of each solver path, batches of ``n`` alike members, and the ratio
     to the ordinary (paper24-like, RK4 at 3 substeps) member."""
     stiff = gain_sets(n)
@@ -75,7 +76,7 @@ def path_costs(p, road, duration, n: int) -> dict:
             "paper27-like": gain_sets(n, base="paper27"), "stiff": stiff}
     out = {}
     for name, K in sets.items():
-        secs, m = timed(lambda K=K: js.simulate_batch(p, K, road, duration))
+        secs, m = timed(lambda K=K: js.simulate_batch(p, K, road, duration, dtype=dtype))
         out[name] = {"paths": solver_histogram(p, K), "seconds_per_member": secs / n,
                      "valid": int(np.sum(m.valid))}
     base = out["paper24-like"]["seconds_per_member"]
@@ -93,6 +94,8 @@ def main(argv=None) -> int:
     ap.add_argument("--n-ref", type=int, help="designs integrated by scipy (default 4, quick 1)")
     ap.add_argument("--n-paths", type=int, help="members per batch in the path-cost table (default 256, quick 32)")
     ap.add_argument("--road", default="paper", help="road spec (default: paper, road (25))")
+    ap.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                    help="precision of the batched RK4 members (default float64)")
     ap.add_argument("--out", default="results/bench_sim.json")
     args = ap.parse_args(argv)
     sizes = args.sizes or ([1, 256] if args.quick else [1, 256, 4096])
@@ -110,13 +113,13 @@ def main(argv=None) -> int:
     for n in sizes:
         K, k = gain_sets(n), min(n, n_ref)
         K[:k] = Kref[:k]  # the first members are the ones the reference integrated
-        secs, m = timed(lambda: js.simulate_batch(p, K, road, duration))
+        secs, m = timed(lambda: js.simulate_batch(p, K, road, duration, dtype=args.dtype))
         err = float(np.max(np.abs(m.rms_accel[:k] / np.asarray(refs[:k]) - 1)))
         rows.append({"n": n, "seconds": secs, "designs_per_second": n / secs,
                      "valid": int(np.sum(m.valid)), "max_rel_error_vs_scipy": err,
                      "paths": solver_histogram(p, K)})
     peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    costs = path_costs(p, road, duration, args.n_paths or (32 if args.quick else 256))
+    costs = path_costs(p, road, duration, args.n_paths or (32 if args.quick else 256), args.dtype)
 
     n_dfx = 8 if args.quick else 64
     Kd, k = gain_sets(n_dfx), min(n_dfx, n_ref)
@@ -130,7 +133,7 @@ def main(argv=None) -> int:
         "device": str(jax.devices()[0].platform), "n_devices": jax.local_device_count(),
         "machine": platform.processor() or platform.machine(), "duration_s": duration,
         "road": spec.label,
-        "dtype": "float64", "rows": rows,
+        "dtype": args.dtype, "rows": rows,
         "scipy_seconds_per_design": scipy_per_design,
         "diffrax_tsit5": {"n": n_dfx, "designs_per_second": n_dfx / dsecs, "max_rel_error_vs_scipy": derr},
         "designs_per_second": best["designs_per_second"],
@@ -148,7 +151,7 @@ def main(argv=None) -> int:
         print(json.dumps(result))
     else:
         print(f"device: {result['device']} x{result['n_devices']} ({result['machine']}), "
-              f"{duration:g} s of road {spec.label}, float64")
+              f"{duration:g} s of road {spec.label}, {args.dtype}")
         print(f"scipy solve_ivp DOP853 (rtol 1e-10): {scipy_per_design:.2f} s per design")
         print(f"{'N':>6} {'seconds':>9} {'designs/s':>10} {'speedup':>8} {'valid':>6} {'max rel err':>11}  paths")
         for r in rows:

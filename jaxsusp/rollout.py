@@ -160,45 +160,66 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
     and within an interval the sinusoids' phasors are rotated by half steps
     (:class:`jaxsusp.roads.Phasors`); a :class:`RoadTable` gives those same values read off."""
     substeps = solver.substeps
-    static = isinstance(substeps, int)
-    h = dt / substeps
-    unroll = {"unroll": min(substeps, 8)} if static else {}
     rk4 = isinstance(solver, RK4)
+    refine = solver.refine if rk4 else 0
     table = isinstance(road, RoadTable)
-    rot = None if table else half_step_rotation(road, h)
-    if table and static and road.substeps % substeps:
-        raise ValueError(f"a table of {road.substeps} substeps serves no solver of {substeps}")
-    stride = road.substeps // substeps if table else None  # columns per half step
+    for count in (substeps, refine * substeps):
+        if table and isinstance(count, int) and count and road.substeps % count:
+            raise ValueError(f"a table of {road.substeps} substeps serves no solver of {count}")
 
-    def step(x, w, wm, w1):  # x: the tuple of the 6 components (see the carry below)
+    def step(x, h, w, wm, w1):  # x: the tuple of the 6 components (see the carry below)
         if rk4:
             return rk4_step(field, x, h, w, wm, w1)
         return components(ros2_step(field, jnp.stack(x), h, w, w1, jac))
 
-    def interval(carry, row):
-        k, x, w, acc = carry
-        t0 = k * dt
+    def advance(x, w, t0, row, count):
+        """(x, w) after one sample interval of ``count`` steps from ``x``."""
+        static = isinstance(count, int)
+        unroll = {"unroll": min(count, 8)} if static else {}
+        h = dt / count
         if table:
-            nodes, zr, w_sample = row
+            nodes = row[0]
+            stride = road.substeps // count  # columns per half step
 
             def body(j, x):
                 i = 2 * j * stride
-                return step(x, nodes[i], nodes[i + stride], nodes[i + 2 * stride])
+                return step(x, h, nodes[i], nodes[i + stride], nodes[i + 2 * stride])
 
-            x = jax.lax.fori_loop(0, substeps, body, x, **unroll)
-            s = sample(x, t0 + dt, (zr, w_sample))
-        else:
-            def body(j, state):
-                x, w, z = state
-                t = t0 + j * h
-                zm = z.rotate(rot)
-                z1 = zm.rotate(rot)
-                w1 = velocity_from_phasors(road, z1, t + h)
-                wm = velocity_from_phasors(road, zm, t + 0.5 * h) if rk4 else None
-                return step(x, w, wm, w1), w1, z1
+            return jax.lax.fori_loop(0, count, body, x, **unroll), nodes[-1]
+        rot = half_step_rotation(road, h)
 
-            x, w, _ = jax.lax.fori_loop(0, substeps, body, (x, w, Phasors.at(road, t0)), **unroll)
-            s = sample(x, t0 + dt)
+        def body(j, state):
+            x, w, z = state
+            t = t0 + j * h
+            zm = z.rotate(rot)
+            z1 = zm.rotate(rot)
+            w1 = velocity_from_phasors(road, z1, t + h)
+            wm = velocity_from_phasors(road, zm, t + 0.5 * h) if rk4 else None
+            return step(x, h, w, wm, w1), w1, z1
+
+        x, w, _ = jax.lax.fori_loop(0, count, body, (x, w, Phasors.at(road, t0)), **unroll)
+        return x, w
+
+    def interval(carry, row):
+        k, x0, w0, acc = carry
+        t0 = k * dt
+        x, w = advance(x0, w0, t0, row, substeps)
+        if refine:
+            # Where x6 changed sign the field jumps (see RK4.refine): that member's interval
+            # again at refine × substeps steps.  The repeat is computed whenever any member of
+            # the batch (over solver.axes) crossed, and taken only by those that did, so that
+            # a member's result never depends on the others in its batch.  The sign is
+            # compared at the interval's ends only (a flag per substep cost 16 % of the whole
+            # loop instead of 3 %, measured at N = 4096, 2 host devices; the same errors on
+            # road (25)).  A NaN member never counts: it must not slow its batch down.
+            c = jnp.sign(x0[5]) * jnp.sign(x[5]) < 0
+
+            def again():
+                fine = advance(x0, w0, t0, row, refine * substeps)
+                return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), fine, (x, w))
+
+            x, w = jax.lax.cond(_any(c, solver.axes), again, lambda: (x, w))
+        s = sample(x, t0 + dt, row[1:]) if table else sample(x, t0 + dt)
         return (k + 1, x, w, _observed(observer, acc, s, k, n_observed)), ((jnp.stack(x), s) if record else None)
 
     # The sample index rides in the carry (no length-n array of indices: a long horizon
@@ -207,7 +228,7 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
     # N = 1024 gain sets, 3 substeps, one core: 24–26 ns per field evaluation and member
     # against 38–43 ns with an (N, 6) state and a batched dot per product).
     w0 = road.w[0, 0] if table else road_input(road, 0.0)[1]
-    carry = (jnp.asarray(0), components(jnp.zeros(6)), w0, observer.init())
+    carry = (jnp.asarray(0), components(jnp.zeros(6, jnp.result_type(w0))), w0, observer.init())
     xs = (road.w, road.zr, road.w_sample) if table else None
     if block is None:
         (_, _, _, acc), ys = jax.lax.scan(interval, carry, xs, length=n_steps)
@@ -223,6 +244,12 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
 
     (_, _, _, acc), _ = jax.lax.scan(run_block, carry, xs, length=n_steps // block)
     return acc, None
+
+
+def _any(flag, axes: tuple):
+    """``flag`` or'ed over the named vmap axes ``axes`` (unbatched when they are all the
+    batch's axes: then a ``lax.cond`` on it stays a branch instead of a select)."""
+    return jax.lax.pmax(flag.astype(jnp.int32), axes) > 0 if axes else flag
 
 
 def _adaptive_solve(field, sample, road, solver: Adaptive, n_steps, dt):

@@ -57,6 +57,12 @@ RK4_SUBSTEP_LIMIT = 12
 #: 1e-9; ROS2 is second order: 16 substeps gave 6e-6…1e-5 at twice the cost, 13× an
 #: ordinary member), and within 2.5e-5 of Radau for a spool gain of −4e7 (1 s).
 ROSENBROCK_SUBSTEPS = 8
+#: RK4 sample intervals in which the spool displacement x6 changes sign are integrated again
+#: at this many times their substeps (:class:`~jaxsusp.solvers.RK4` ``refine``), decided for
+#: the whole batch.  Measured on road (25), 5 s, against scipy: a paper24-like set's RMS
+#: acceleration 1.21e-6 off at 3 substeps, 3.1e-7 with 2 (2.1e-7 with 4, 1.6e-7 with 8: the
+#: remainder is RK4's own); paper24 itself 1.0e-7 either way.
+REFINE = 2
 
 
 @partial(jax.jit, static_argnames=("solver", "n_steps", "dt", "record"))
@@ -111,12 +117,12 @@ def _route(sub: np.ndarray, stiff: str) -> np.ndarray:
     return np.where(sub < 0, _FLAGGED, np.where(sub == 0, code, np.where(sub > RK4_SUBSTEP_LIMIT, _ROS2, sub)))
 
 
-def _solver(route: int):
+def _solver(route: int, axes: tuple = ()):
     if route == _ROS2:
         return Rosenbrock(ROSENBROCK_SUBSTEPS)
     if route == _ADAPTIVE:
         return Adaptive()
-    return RK4(int(route))
+    return RK4(int(route), REFINE, axes)
 
 
 def solver_histogram(p: PlantParams, K: Float[Array, "N 2 6"], dt: float = DEFAULT_DT,
@@ -165,32 +171,72 @@ CHUNK = 2048
 STATIC_GROUP = 256
 
 
+#: Precisions of :func:`simulate_batch`'s ``dtype``.
+DTYPES = ("float64", "float32")
+
+
+def _single(tree):
+    """``tree`` with its floating leaves in float32 (integers and static fields unchanged)."""
+    return jax.tree_util.tree_map(
+        lambda a: a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
 @partial(jax.jit, static_argnames=("n_steps", "dt", "static_route", "road_batched",
-                                   "plant_batched", "paired"))
+                                   "plant_batched", "paired", "dtype"))
 def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batched,
-               plant_batched, paired, n_observed=None) -> Metrics:
+               plant_batched, paired, n_observed=None, dtype="float64") -> Metrics:
     """vmap of :func:`rollout` over gains (and roads, plants), with the solver of
     ``static_route`` (a :func:`_route` code); ``"rk4"`` or ``"ros2"``: that method with a
     traced ``substeps``, so that a genetic algorithm's small groups with varying substep
     counts reuse one program per bucket size.  ``road``: a Road or its RoadTable.
-    ``n_observed`` (paired only): samples observed per scenario ``(S,)``.
+    ``n_observed`` (paired only): samples observed per scenario ``(S,)``.  ``dtype``
+    ``"float32"``: an RK4 route integrates in single precision (see :func:`simulate_batch`).
     """
     observer = MetricsObserver(dt)
-    traced = {"rk4": RK4, "ros2": Rosenbrock}
-    solver = traced[static_route](substeps) if static_route in traced else _solver(static_route)
+    rk4 = static_route == "rk4" or (isinstance(static_route, int) and static_route > 0)
+    if dtype == "float32" and rk4:
+        p, K, eps, road = _single((p, K, eps, road))
+    # Every vmap axis is named, so that RK4's repeat of a crossing interval is decided once
+    # for the whole batch (a branch, not a select that would run it for every interval).
+    axes = ("gains",) + (("scenarios",) if paired else (("roads",) if road_batched else ())
+                         + (("plants",) if plant_batched else ()))
+    if static_route == "rk4":
+        solver = RK4(substeps, REFINE, axes)
+    elif static_route == "ros2":
+        solver = Rosenbrock(substeps)
+    else:
+        solver = _solver(static_route, axes)
 
     def one(p, K, eps, road, n_obs=None):
         return rollout(p, FuzzyPDC(K, eps), road, solver, observer, n_steps, dt, n_observed=n_obs)[0]
 
     if paired:  # scenario axis: the s-th plant drives on the s-th road, for its own horizon
-        fn = jax.vmap(one, in_axes=(None, 0, 0, None, None))
-        return jax.vmap(fn, in_axes=(0, None, None, 0, 0))(p, K, eps, road, n_observed)
-    fn = jax.vmap(one, in_axes=(None, 0, 0, None))
-    if road_batched:
-        fn = jax.vmap(fn, in_axes=(None, None, None, 0))
-    if plant_batched:
-        fn = jax.vmap(fn, in_axes=(0, None, None, None))
-    return fn(p, K, eps, road)
+        fn = jax.vmap(one, in_axes=(None, 0, 0, None, None), axis_name="gains")
+        fn = jax.vmap(fn, in_axes=(0, None, None, 0, 0), axis_name="scenarios")
+    else:
+        fn = jax.vmap(lambda p, K, eps, road, _: one(p, K, eps, road), in_axes=(None, 0, 0, None, None),
+                      axis_name="gains")
+        if road_batched:
+            fn = jax.vmap(fn, in_axes=(None, None, None, 0, None), axis_name="roads")
+        if plant_batched:
+            fn = jax.vmap(fn, in_axes=(0, None, None, None, None), axis_name="plants")
+    return _per_device(fn, len(axes) - 1)(p, K, eps, road, n_observed)
+
+
+def _per_device(fn, n_lead: int):
+    """``fn(p, K, eps, road, n_observed)`` run on each local device for its own share of the
+    gain sets (``jax.shard_map``), its result's gain axis after ``n_lead`` others.  Why: a
+    batch-wide decision inside (RK4's repeat of a crossing interval) is then each device's
+    own; taken over the whole sharded batch it was an all-reduce per sample interval that
+    kept the two host devices in lockstep (measured: 13 % slower at N = 2048, 2 s, against
+    1 % on one device)."""
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        return fn
+    mesh = Mesh(np.array(devices), ("batch",))
+    rep, split = PartitionSpec(), PartitionSpec("batch")
+    return jax.shard_map(fn, mesh=mesh, in_specs=(rep, split, split, rep, rep),
+                         out_specs=PartitionSpec(*([None] * n_lead), "batch"), check_vma=False)
 
 
 #: Tabulated roads (:class:`~jaxsusp.rollout.RoadTable`) are kept for reuse across calls (a
@@ -200,7 +246,8 @@ TABLE_CACHE = 16
 TABLE_BYTES = 64 << 20
 #: Substeps of the one table per road and horizon: the least common multiple of every count
 #: a batch integrates at (RK4's up to RK4_SUBSTEP_LIMIT, ROS2's), so that each reads it.
-TABLE_SUBSTEPS = math.lcm(*(int(v) for v in LADDER[LADDER <= RK4_SUBSTEP_LIMIT]), ROSENBROCK_SUBSTEPS)
+TABLE_SUBSTEPS = math.lcm(*(int(v) * m for v in LADDER[LADDER <= RK4_SUBSTEP_LIMIT] for m in (1, REFINE)),
+                          ROSENBROCK_SUBSTEPS)
 _tables: OrderedDict = OrderedDict()
 
 
@@ -262,6 +309,7 @@ def simulate_batch(
     stiff: str = "implicit",
     eps: Float[Array, " N"] | float = 1.0,
     paired: bool = False,
+    dtype: str = "float64",
 ) -> Metrics:
     """Metrics of N PDC gain sets, optionally over R stacked roads and P stacked plants.
 
@@ -279,6 +327,12 @@ def simulate_batch(
     cost); those beyond :data:`~jaxsusp.stepsize.MAX_SUBSTEPS` do too with
     ``stiff="implicit"``, go to diffrax's adaptive Kvaerno5 with ``stiff="adaptive"``
     (accurate, unbounded cost), or are flagged ``FLAG_TOO_STIFF`` with ``stiff="flag"``.  :func:`solver_histogram` says which members take which path.
+    ``dtype="float32"``: the RK4 members integrate their state in single precision (the
+    metrics' sums, maxima and the W_k filter stay double), a fast path checked against the
+    float64 default in ``tests/test_sim_fast.py``; the Rosenbrock and adaptive paths stay
+    float64.  Measured on road (25), 5 s, 2048 paper24-like sets, 2 host devices: 1.29× the
+    throughput, RMS metrics within 2.3e-7 (rms_accel), 1.2e-6 (rms_zs) of float64 and peaks
+    within 7e-6 (max_voltage; 1.3e-5 for paper26 at 12 substeps).
     """
     require_x64()
     K = np.asarray(K, dtype=float)
@@ -286,6 +340,8 @@ def simulate_batch(
         raise InputError(f"gains must have shape (N, 2, 6), got {K.shape}")
     if stiff not in ("implicit", "adaptive", "flag"):
         raise InputError(f"stiff must be 'implicit', 'adaptive' or 'flag', got {stiff!r}")
+    if dtype not in DTYPES:
+        raise InputError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
     eps = np.broadcast_to(np.asarray(eps, dtype=float), K.shape[:1])
     durations = np.atleast_1d(np.asarray(duration, dtype=float))
     if durations.ndim != 1 or (durations.size > 1 and not paired):
@@ -319,7 +375,7 @@ def simulate_batch(
         static = ("ros2" if r == _ROS2 else "rk4") if traced else int(r)
         steps = jnp.asarray(ROSENBROCK_SUBSTEPS if r == _ROS2 else max(r, 1))
         m = _run_gains(p, _shard(K[padded]), _shard(eps[padded]), road if r == _ADAPTIVE else table,
-                       n, float(dt), steps, static, road_batched, plant_batched, paired, observed)
+                       n, float(dt), steps, static, road_batched, plant_batched, paired, observed, dtype)
         pending.append((idx, m))
     for idx, m in pending:
         for field, arr in zip(out, m):

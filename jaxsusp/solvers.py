@@ -22,9 +22,24 @@ import jax.numpy as jnp
 
 
 class RK4(eqx.Module):
-    """Fixed-step RK4 at h = dt / ``substeps``."""
+    """Fixed-step RK4 at h = dt / ``substeps``; ``refine`` > 0: a sample interval in which the
+    spool displacement x6 changes sign is integrated again at ``refine × substeps`` steps.
+
+    Why: at x6 = 0 the sign in f of (4) flips, f jumps (by ~400 √Pa at |F_a| = 500 N) and with
+    it the memberships and the PDC voltage, so the closed-loop field is discontinuous there and
+    RK4 loses its order at each crossing.  On road (25) those 58 crossings in 5 s set the error
+    (a paper24-like set at 3 substeps: RMS acceleration 1.2e-6 off scipy; at 6, 12, 24
+    substeps throughout 2.2e-7, 1.1e-7, 5.7e-8: first order).  A member takes the repeat only
+    where it crossed itself, so its result does not depend on its batch; but the repeat is
+    computed for the batch whenever any member crossed (``axes``: the names of the vmap axes
+    of that batch; ``()``: the member's own decision, a real branch for one run and a select,
+    computed every interval, under an unnamed vmap).  That is cheap because the crossings of
+    similar gain sets cluster in time: 80 of 5000 intervals for 256 bench sets.
+    """
 
     substeps: int | jax.Array = 1
+    refine: int = eqx.field(static=True, default=0)
+    axes: tuple = eqx.field(static=True, default=())
 
     #: Where in a step the road velocity is needed, in half steps (start, middle, end).
     nodes = (0, 1, 2)

@@ -197,3 +197,54 @@ def test_rk4_stage_loop_is_the_textbook_step(plant):
     g_want = np.asarray(jax.grad(last(textbook))(ctrl.K))
     assert np.any(g != 0)
     np.testing.assert_allclose(g, g_want, rtol=1e-12, atol=1e-12 * np.max(np.abs(g_want)))
+
+
+def _bench_like(n, seed=0):
+    """paper24 scaled by [0.9, 1.1] with 0.2 % element-wise noise (as experiments/bench_sim.py)."""
+    rng = np.random.default_rng(seed)
+    K0 = js.load_gains("paper24")
+    return K0[None] * (1 + 0.1 * rng.uniform(-1, 1, (n, 1, 1))) * (1 + 0.002 * rng.standard_normal((n, 2, 6)))
+
+
+def test_float32_path_matches_float64(plant, road):
+    """``dtype="float32"`` integrates the RK4 members in single precision: on road (25) its RMS
+    metrics stay within 1e-6 of the float64 default, rms_zs within 2e-6 (measured here, 2 s:
+    1.6e-7 rms_accel, 5.9e-7 rms_zs; at 5 s over 2048 sets 2.3e-7 and 1.2e-6), its peaks
+    within 5e-5 (measured up to 1.3e-5, max_voltage of paper26 at 12 substeps); it does differ
+    (the option is in effect); a stiff member on the ROS2 path is the float64 one."""
+    K = np.concatenate([_bench_like(6), js.load_gains("paper26")[None], js.load_gains("paper27")[None]])
+    assert solver_histogram(plant, K) == {"rk4x3": 6, "rk4x12": 1, f"ros2x{ROSENBROCK_SUBSTEPS}": 1}
+    ref = js.simulate_batch(plant, K, road, duration=2.0)
+    fast = js.simulate_batch(plant, K, road, duration=2.0, dtype="float32")
+    assert np.array_equal(fast.valid, ref.valid) and bool(np.all(ref.valid))
+    diff = {}
+    for key in ("rms_accel", "wk_rms_accel", "rms_zs", "rms_tyre_load", "peak_accel", "max_deflection",
+                "max_force", "max_voltage"):
+        a, b = np.asarray(getattr(fast, key)), np.asarray(getattr(ref, key))
+        diff[key] = np.abs(a / b - 1)
+        tol = 2e-6 if key == "rms_zs" else 1e-6 if key.startswith(("rms", "wk")) else 5e-5
+        assert np.all(diff[key] <= tol), (key, diff[key])
+    assert max(float(np.max(d[:-1])) for d in diff.values()) > 1e-9  # single precision is in effect
+    assert all(float(d[-1]) == 0.0 for d in diff.values())  # ROS2 stays float64
+    with pytest.raises(js.InputError):
+        js.simulate_batch(plant, K[:1], road, duration=0.1, dtype="float16")
+
+
+def test_crossing_refinement_is_per_member(plant, road, reference):
+    """The repeat of an interval where x6 changes sign (RK4.refine) takes a member's own
+    crossings only: the same metrics alone as beside 7 others, and closer to scipy (DOP853)
+    than plain RK4 at its substeps (measured here, 2 s: 1.3e-7 against 3.5e-7; 5 s on the
+    bench's first set: 3.1e-7 against 1.2e-6)."""
+    from jaxsusp.metrics import MetricsObserver
+    from jaxsusp.rollout import rollout
+    from jaxsusp.solvers import RK4
+
+    K = _bench_like(8)
+    batch = js.simulate_batch(plant, K, road, duration=2.0)
+    alone = js.simulate_batch(plant, K[:1], road, duration=2.0)
+    np.testing.assert_allclose(batch.rms_accel[0], alone.rms_accel[0], rtol=1e-12)
+    ref, _ = reference(("fast-refine",), plant, "fuzzy", K[0], road, duration=2.0)
+    plain = jax.jit(lambda k: rollout(plant, js.FuzzyPDC(k), road, RK4(3), MetricsObserver(1e-3), 2000, 1e-3)[0])
+    err_plain = abs(float(plain(jnp.asarray(K[0])).rms_accel) / ref["rms_accel"] - 1)
+    err = abs(float(alone.rms_accel[0]) / ref["rms_accel"] - 1)
+    assert err < 0.5 * err_plain, (err, err_plain)
