@@ -332,7 +332,8 @@ def simulate_batch(
     float64 default in ``tests/test_sim_fast.py``; the Rosenbrock and adaptive paths stay
     float64.  Measured on road (25), 5 s, 2048 paper24-like sets, 2 host devices: 1.29× the
     throughput, RMS metrics within 2.3e-7 (rms_accel), 1.2e-6 (rms_zs) of float64 and peaks
-    within 7e-6 (max_voltage; 1.3e-5 for paper26 at 12 substeps).
+    within 7e-6 (max_voltage; 1.3e-5 for paper26 at 12 substeps); on a bump road rms_zs
+    differed by 7.8e-6, hence not the default.
     """
     require_x64()
     K = np.asarray(K, dtype=float)

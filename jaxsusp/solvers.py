@@ -25,9 +25,9 @@ class RK4(eqx.Module):
     """Fixed-step RK4 at h = dt / ``substeps``; ``refine`` > 0: a sample interval in which the
     spool displacement x6 changes sign is integrated again at ``refine × substeps`` steps.
 
-    Why: at x6 = 0 the sign in f of (4) flips, f jumps (by ~400 √Pa at |F_a| = 500 N) and with
-    it the memberships and the PDC voltage, so the closed-loop field is discontinuous there and
-    RK4 loses its order at each crossing.  On road (25) those 58 crossings in 5 s set the error
+    Why: at x6 = 0 the sign in f of (4) flips; f jumps (2975 ↔ 3440 √Pa at |F_a| = 500 N),
+    and so do the memberships and the PDC voltage: the closed-loop field is discontinuous
+    there, and RK4 loses its order at each crossing.  On road (25) those 58 crossings in 5 s set the error
     (a paper24-like set at 3 substeps: RMS acceleration 1.2e-6 off scipy; at 6, 12, 24
     substeps throughout 2.2e-7, 1.1e-7, 5.7e-8: first order).  A member takes the repeat only
     where it crossed itself, so its result does not depend on its batch; but the repeat is
