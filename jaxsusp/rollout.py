@@ -169,7 +169,7 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
 
     def step(x, h, w, wm, w1):  # x: the tuple of the 6 components (see the carry below)
         if rk4:
-            return rk4_step(field, x, h, w, wm, w1)
+            return rk4_step(field, x, h, w, wm, w1, solver.unroll_stages)
         return components(ros2_step(field, jnp.stack(x), h, w, w1, jac))
 
     def advance(x, w, t0, row, count):

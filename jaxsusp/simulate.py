@@ -200,8 +200,8 @@ def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batche
     # for the whole batch (a branch, not a select that would run it for every interval).
     axes = ("gains",) + (("scenarios",) if paired else (("roads",) if road_batched else ())
                          + (("plants",) if plant_batched else ()))
-    if static_route == "rk4":
-        solver = RK4(substeps, REFINE, axes)
+    if static_route == "rk4":  # a small group: see STATIC_GROUP
+        solver = RK4(substeps, REFINE, axes, unroll_stages=True)
     elif static_route == "ros2":
         solver = Rosenbrock(substeps)
     else:

@@ -40,6 +40,9 @@ class RK4(eqx.Module):
     substeps: int | jax.Array = 1
     refine: int = eqx.field(static=True, default=0)
     axes: tuple = eqx.field(static=True, default=())
+    #: the four stages unrolled (see :func:`rk4_step`): for small batches, whose cost is the
+    #: kernels launched per step, not the arithmetic
+    unroll_stages: bool = eqx.field(static=True, default=False)
 
     #: Where in a step the road velocity is needed, in half steps (start, middle, end).
     nodes = (0, 1, 2)
@@ -68,7 +71,7 @@ class Adaptive(eqx.Module):
     max_steps: int = 200_000  #: a run that needs more is flagged, never returned as valid
 
 
-def rk4_step(field, x, h, w0, wm, w1):
+def rk4_step(field, x, h, w0, wm, w1, unroll: bool = False):
     """One RK4 step of ``ẋ = field(x, w)`` with step ``h`` [s], given the road velocity at the
     step's start, middle and end [m/s]:
 
@@ -82,6 +85,11 @@ def rk4_step(field, x, h, w0, wm, w1):
     component's kernel and recomputes every earlier stage in every later one (the fused code
     grew ~10× and ran 1.6–2× slower; a matrix product per stage, the previous form, cut the
     recomputation by being unfusable, but as a batched dot it cost more than the field).
+    ``unroll``: the stages unrolled, for small batches, whose cost is the kernels launched per
+    step rather than the arithmetic: a search generation (24 gain sets on the 7 scenarios of
+    ``train``) simulated in 1.65 s against 3.08 s, 48 sets in 3.7 s against 5.7 s, the same
+    metrics to the last digit (the simulator unrolls below ``STATIC_GROUP``; at 1024 sets on
+    one road the loop ran 2-3x faster).
     The arithmetic is the textbook expression's, term by term, in its order.
     """
     tm = jax.tree_util.tree_map
@@ -97,7 +105,7 @@ def rk4_step(field, x, h, w0, wm, w1):
         return k, tm(lambda t, q: t + weight[s] * q, total, k)  # 0 + 1·k1 is k1 exactly
 
     zero = tm(jnp.zeros_like, x)
-    _, total = jax.lax.fori_loop(0, 4, stage, (zero, zero))
+    _, total = jax.lax.fori_loop(0, 4, stage, (zero, zero), unroll=unroll)
     return tm(lambda y, t: y + (h / 6.0) * t, x, total)
 
 

@@ -181,6 +181,8 @@ def test_rk4_stage_loop_is_the_textbook_step(plant):
     np.testing.assert_allclose(np.asarray(rk4_step(field, x, h, w0, wm, w1)), want, rtol=1e-14, atol=0)
     tup = rk4_step(lambda y, w: tuple(field(jnp.stack(y), w)), tuple(x), h, w0, wm, w1)
     np.testing.assert_allclose(np.array([float(v) for v in tup]), want, rtol=1e-14, atol=0)
+    unrolled = rk4_step(field, x, h, w0, wm, w1, unroll=True)
+    np.testing.assert_allclose(np.asarray(unrolled), want, rtol=1e-14, atol=0)
 
     def textbook(f, y):
         q1 = f(y, w0)
@@ -204,6 +206,21 @@ def _bench_like(n, seed=0):
     rng = np.random.default_rng(seed)
     K0 = js.load_gains("paper24")
     return K0[None] * (1 + 0.1 * rng.uniform(-1, 1, (n, 1, 1))) * (1 + 0.002 * rng.standard_normal((n, 2, 6)))
+
+
+def test_small_groups_with_unrolled_stages_match_a_large_group(plant, road):
+    """A group below STATIC_GROUP (traced substeps, RK4 stages unrolled) gives its members the
+    metrics a group of STATIC_GROUP (static substeps, the stages a loop) gives them."""
+    from jaxsusp.simulate import STATIC_GROUP, solver_histogram
+
+    K = _bench_like(STATIC_GROUP, seed=3)
+    assert len(solver_histogram(plant, K, 1e-3)) == 1  # one group: the static program
+    big = js.simulate_batch(plant, K, road, 1.0)
+    small = js.simulate_batch(plant, K[:3], road, 1.0)
+    for name in ("rms_accel", "wk_rms_accel", "rms_zs", "max_voltage"):
+        a, b = np.asarray(getattr(big, name))[:3], np.asarray(getattr(small, name))
+        assert np.all(np.isfinite(a)) and np.any(a != 0)
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=0)
 
 
 def test_float32_path_matches_float64(plant, road):
