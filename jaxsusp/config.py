@@ -33,6 +33,13 @@ import warnings
 from .errors import ConfigurationError
 
 _FLAG = "--xla_force_host_platform_device_count"
+#: XLA CPU code for 512-bit vectors where the CPU has them (a preference: narrower CPUs keep
+#: theirs).  Measured on this AVX-512 machine, 5 s road, paper24 ± 5 %, two pairs each: 4096
+#: gain sets 3999 and 3856 against 3860 and 3730 design-sims/s, 256 sets 1894 and 2156
+#: against 1780 and 1872; the metrics bit for bit the same (300 sets on iso-C:4@8); the
+#: batched LMI design within the noise (47.6 and 46.4 against 42.9 and 50.2 a second).
+_VECTOR_FLAG = "--xla_cpu_prefer_vector_width"
+_VECTOR_WIDTH = 512
 #: Values of ``JAXSUSP_COMPILATION_CACHE`` (or of ``compilation_cache``) that turn the cache off.
 _OFF = ("", "0", "off", "none", "false", "no")
 #: Programs that compile faster than this [s] are not written.  JAX's default is 1 s; 0 keeps
@@ -82,7 +89,10 @@ def configure(x64: bool = True, host_devices: int | None = None,
     flags = os.environ.get("XLA_FLAGS", "")
     if not _backend_started():
         if _FLAG not in flags:
-            os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={n}".strip()
+            flags = f"{flags} {_FLAG}={n}".strip()
+        if _VECTOR_FLAG not in flags:  # a user's own choice stays
+            flags = f"{flags} {_VECTOR_FLAG}={_VECTOR_WIDTH}"
+        os.environ["XLA_FLAGS"] = flags
     elif host_devices is not None:
         import jax
 
