@@ -14,13 +14,17 @@ Why these two settings:
 * On a CPU, one XLA device that uses every core ran this small-matrix loop about 4× slower
   than one host device per core with the batch sharded over them; the device count can only
   be chosen before JAX starts its backend.
+* Also before the backend starts, XLA is asked for 512-bit vector code on the CPU
+  (``--xla_cpu_prefer_vector_width``; a width the user put in ``XLA_FLAGS`` stays): a few
+  per cent faster simulation, the same bits (measurements at :data:`_VECTOR_WIDTH`).
 
 And one cache: compiled XLA programs are kept on disk (JAX's persistent compilation cache,
 by default in ``$XDG_CACHE_HOME/jaxsusp/xla``, ``JAXSUSP_COMPILATION_CACHE`` elsewhere or
 ``off``), for this process and, through the environment, for the search's worker processes.
 It is not bounded (a bound needs the ``filelock`` package, and without it JAX turns the cache
 off silently); deleting the directory is always safe.
-Measured: the first batched JAX LMI design of a fresh process took 39.1 and 41.8 s without it
+Measured (before the barrier method's two phases became one loop): the first batched JAX LMI
+design of a fresh process took 39.1 and 41.8 s without it
 (compiling the barrier method), 6.9 s with it filled; the answers are the same programs'.
 """
 
