@@ -6,7 +6,7 @@ suite call :func:`configure` first; an API user does the same::
     import jaxsusp as js
     js.configure()          # float64, and one XLA host device per CPU core
 
-Why these two settings:
+Why these settings:
 
 * float64 is the reference precision of every result (the closed loop spans eigenvalues from
   −1 to −1e7 s⁻¹ and the LMI certificates are checked to 1e-9), so the simulator refuses to
