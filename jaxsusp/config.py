@@ -16,7 +16,7 @@ Why these settings:
   be chosen before JAX starts its backend.
 * Also before the backend starts, XLA is asked for 512-bit vector code on the CPU
   (``--xla_cpu_prefer_vector_width``; a width the user put in ``XLA_FLAGS`` stays): a few
-  per cent faster simulation, the same bits (measurements at :data:`_VECTOR_WIDTH`).
+  per cent faster simulation, the same bits (measurements at :data:`_VECTOR_FLAG`).
 
 And one cache: compiled XLA programs are kept on disk (JAX's persistent compilation cache,
 by default in ``$XDG_CACHE_HOME/jaxsusp/xla``, ``JAXSUSP_COMPILATION_CACHE`` elsewhere or

@@ -215,11 +215,10 @@ def _barrier(Fa, sup, c, G, m, z0, opts: IPMOptions, R1, R2):
 
     ok0 = jnp.all(jnp.isfinite(z0))
     z0 = jnp.where(ok0, z0, 0.0)
-    no = jnp.array(False)
     state = (z0, jnp.float64(1.0), jnp.int32(0), jnp.int32(0),
-             jnp.where(ok0, RUNNING, FAILED).astype(jnp.int32), no, jnp.array(True))
-    z, _, it, _, status, two, _ = jax.lax.while_loop(cond, body, state)
-    status = jnp.where((status == RUNNING) | ((status == OPTIMAL) & ~two), FAILED, status)
+             jnp.where(ok0, RUNNING, FAILED).astype(jnp.int32), jnp.array(False), jnp.array(True))
+    z, _, it, _, status, _, _ = jax.lax.while_loop(cond, body, state)
+    status = jnp.where(status == RUNNING, FAILED, status)  # OPTIMAL only ever in phase 2
     f0 = parts(z, jnp.array(True), R2)[0][0]
     return z[:-1], status, it, f0
 
