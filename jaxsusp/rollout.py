@@ -162,6 +162,12 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
     substeps = solver.substeps
     rk4 = isinstance(solver, RK4)
     refine = solver.refine if rk4 else 0
+    below = solver.refine_below if rk4 else None
+    if refine and below is not None and isinstance(substeps, int) and substeps >= below:
+        refine = 0  # fine enough steps: no repeat (a traced count decides in the loop)
+    below = solver.refine_below if rk4 else None
+    if refine and below is not None and isinstance(substeps, int) and substeps >= below:
+        refine = 0  # fine enough steps: no repeat (a traced count decides in the loop)
     table = isinstance(road, RoadTable)
     for count in (substeps, refine * substeps):
         if table and isinstance(count, int) and count and road.substeps % count:
@@ -218,7 +224,10 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
                 fine = advance(x0, w0, t0, row, refine * substeps)
                 return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), fine, (x, w))
 
-            x, w = jax.lax.cond(_any(c, solver.axes), again, lambda: (x, w))
+            crossed = _any(c, solver.axes)
+            if below is not None and not isinstance(substeps, int):
+                crossed = crossed & (substeps < below)
+            x, w = jax.lax.cond(crossed, again, lambda: (x, w))
         s = sample(x, t0 + dt, row[1:]) if table else sample(x, t0 + dt)
         return (k + 1, x, w, _observed(observer, acc, s, k, n_observed)), ((jnp.stack(x), s) if record else None)
 

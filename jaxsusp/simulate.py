@@ -63,6 +63,14 @@ ROSENBROCK_SUBSTEPS = 8
 #: acceleration 1.21e-6 off at 3 substeps, 3.1e-7 with 2 (2.1e-7 with 4, 1.6e-7 with 8: the
 #: remainder is RK4's own); paper24 itself 1.0e-7 either way.
 REFINE = 2
+#: ... but only for RK4 counts below this: at 6 substeps and more the crossings' error is
+#: small without the repeat.  Measured against scipy (DOP853, rtol 1e-10), 5 s of road (25),
+#: 3 certified grid designs per count, RMS acceleration with the repeat | without: at 2–4
+#: substeps up to 1.0e-6 | 1.6e-6, at 6 up to 5.8e-9 | 1.7e-8, at 8 8.1e-10 | 2.4e-9, at 12
+#: 4.1e-9 | 3.5e-9.  A grid chunk of 800 diverse designs on the 7 train scenarios, whose
+#: members cross somewhere in almost every interval, paid the repeat nearly everywhere: its
+#: groups at 6, 8 and 12 substeps took 2.4, 3.7 and 4.5 s with it.
+REFINE_BELOW = 6
 
 
 @partial(jax.jit, static_argnames=("solver", "n_steps", "dt", "record"))
@@ -122,7 +130,7 @@ def _solver(route: int, axes: tuple = ()):
         return Rosenbrock(ROSENBROCK_SUBSTEPS)
     if route == _ADAPTIVE:
         return Adaptive()
-    return RK4(int(route), REFINE, axes)
+    return RK4(int(route), REFINE, axes, refine_below=REFINE_BELOW)
 
 
 def solver_histogram(p: PlantParams, K: Float[Array, "N 2 6"], dt: float = DEFAULT_DT,
@@ -201,7 +209,7 @@ def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batche
     axes = ("gains",) + (("scenarios",) if paired else (("roads",) if road_batched else ())
                          + (("plants",) if plant_batched else ()))
     if static_route == "rk4":  # a small group: see STATIC_GROUP
-        solver = RK4(substeps, REFINE, axes, unroll_stages=True)
+        solver = RK4(substeps, REFINE, axes, unroll_stages=True, refine_below=REFINE_BELOW)
     elif static_route == "ros2":
         solver = Rosenbrock(substeps)
     else:
@@ -246,8 +254,8 @@ TABLE_CACHE = 16
 TABLE_BYTES = 64 << 20
 #: Substeps of the one table per road and horizon: the least common multiple of every count
 #: a batch integrates at (RK4's up to RK4_SUBSTEP_LIMIT, ROS2's), so that each reads it.
-TABLE_SUBSTEPS = math.lcm(*(int(v) * m for v in LADDER[LADDER <= RK4_SUBSTEP_LIMIT] for m in (1, REFINE)),
-                          ROSENBROCK_SUBSTEPS)
+TABLE_SUBSTEPS = math.lcm(*(int(v) * m for v in LADDER[LADDER <= RK4_SUBSTEP_LIMIT]
+                            for m in ((1, REFINE) if v < REFINE_BELOW else (1,))), ROSENBROCK_SUBSTEPS)
 _tables: OrderedDict = OrderedDict()
 
 

@@ -34,12 +34,18 @@ class RK4(eqx.Module):
     computed for the batch whenever any member crossed (``axes``: the names of the vmap axes
     of that batch; ``()``: the member's own decision, a real branch for one run and a select,
     computed every interval, under an unnamed vmap).  That is cheap because the crossings of
-    similar gain sets cluster in time: 80 of 5000 intervals for 256 bench sets.
+    similar gain sets cluster in time: 80 of 5000 intervals for 256 bench sets.  With
+    ``refine_below``, only a count of substeps below it repeats: at finer steps the crossings'
+    first-order error is already small (see ``jaxsusp.simulate.REFINE_BELOW``), and a batch of
+    diverse gain sets, in which some member crosses in almost every interval, paid the repeat
+    nearly everywhere.
     """
 
     substeps: int | jax.Array = 1
     refine: int = eqx.field(static=True, default=0)
     axes: tuple = eqx.field(static=True, default=())
+    #: the repeat only while ``substeps`` < this (None: at every count)
+    refine_below: int | None = eqx.field(static=True, default=None)
     #: the four stages unrolled (see :func:`rk4_step`): for small batches, whose cost is the
     #: kernels launched per step, not the arithmetic
     unroll_stages: bool = eqx.field(static=True, default=False)

@@ -265,3 +265,25 @@ def test_crossing_refinement_is_per_member(plant, road, reference):
     err_plain = abs(float(plain(jnp.asarray(K[0])).rms_accel) / ref["rms_accel"] - 1)
     err = abs(float(alone.rms_accel[0]) / ref["rms_accel"] - 1)
     assert err < 0.5 * err_plain, (err, err_plain)
+
+
+def test_fine_steps_take_no_crossing_repeat(plant, road, reference):
+    """At REFINE_BELOW substeps and more an interval where x6 changes sign is not integrated
+    again: paper26 (12 substeps) gets plain RK4's metrics in a small (traced-count) group, and
+    they are within 1e-6 of scipy (DOP853) without the repeat."""
+    from jaxsusp.metrics import MetricsObserver
+    from jaxsusp.rollout import rollout
+    from jaxsusp.simulate import REFINE_BELOW
+    from jaxsusp.solvers import RK4
+
+    K = js.load_gains("paper26")
+    assert solver_histogram(plant, K[None]) == {"rk4x12": 1} and 12 >= REFINE_BELOW
+    m = js.simulate_batch(plant, K[None], road, duration=2.0)
+    plain = rollout(plant, js.FuzzyPDC(jnp.asarray(K)), road, RK4(12), MetricsObserver(1e-3), 2000, 1e-3)[0]
+    refined = rollout(plant, js.FuzzyPDC(jnp.asarray(K)), road, RK4(12, 2), MetricsObserver(1e-3), 2000, 1e-3)[0]
+    assert float(refined.rms_accel) != float(plain.rms_accel)  # the repeat would change them
+    for name in ("rms_accel", "rms_zs", "max_voltage"):
+        # the repeat moved rms_accel by 2.6e-11 here; the table against the phasors: 3e-16
+        np.testing.assert_allclose(getattr(m, name)[0], float(getattr(plain, name)), rtol=1e-13)
+    ref, _ = reference(("fast-fine",), plant, "fuzzy", K, road, duration=2.0)
+    assert abs(float(m.rms_accel[0]) / ref["rms_accel"] - 1) < 1e-6
