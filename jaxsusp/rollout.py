@@ -125,7 +125,7 @@ def rollout(plant: PlantParams, controller: Controller, road: Road | RoadTable, 
         jac = (LowRankJacobian.build(m.A0, dt / solver.substeps, rows)
                if isinstance(solver, Rosenbrock) and rows is not None else None)
         acc, ys = _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
-                                   checkpoint_block, jac, n_observed)
+                                   checkpoint_block, jac, n_observed, (m, controller))
         result = observer.finalize(acc, n_steps if n_observed is None else n_observed)
         xs, samples = ys if record else (None, None)
     elif isinstance(road, RoadTable):
@@ -154,17 +154,16 @@ def _observed(observer, acc, s, k, n_observed):
 
 
 def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record, block, jac=None,
-                     n_observed=None):
+                     n_observed=None, inputs=()):
     """Scan over sample intervals, ``solver.substeps`` fixed steps each (RK4 or ROS2).  The
     road velocity at a step's end is carried into the next step (it is the next step's start),
     and within an interval the sinusoids' phasors are rotated by half steps
-    (:class:`jaxsusp.roads.Phasors`); a :class:`RoadTable` gives those same values read off."""
+    (:class:`jaxsusp.roads.Phasors`); a :class:`RoadTable` gives those same values read off.
+    ``inputs``: the run's parameters (plant matrices, controller): the carry starts batched as
+    they are (:func:`_batched_as`)."""
     substeps = solver.substeps
     rk4 = isinstance(solver, RK4)
     refine = solver.refine if rk4 else 0
-    below = solver.refine_below if rk4 else None
-    if refine and below is not None and isinstance(substeps, int) and substeps >= below:
-        refine = 0  # fine enough steps: no repeat (a traced count decides in the loop)
     below = solver.refine_below if rk4 else None
     if refine and below is not None and isinstance(substeps, int) and substeps >= below:
         refine = 0  # fine enough steps: no repeat (a traced count decides in the loop)
@@ -237,7 +236,8 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
     # N = 1024 gain sets, 3 substeps, one core: 24–26 ns per field evaluation and member
     # against 38–43 ns with an (N, 6) state and a batched dot per product).
     w0 = road.w[0, 0] if table else road_input(road, 0.0)[1]
-    carry = (jnp.asarray(0), components(jnp.zeros(6, jnp.result_type(w0))), w0, observer.init())
+    carry = (jnp.asarray(0), *_batched_as((components(jnp.zeros(6, jnp.result_type(w0))), w0, observer.init()),
+                                          (inputs, w0)))
     xs = (road.w, road.zr, road.w_sample) if table else None
     if block is None:
         (_, _, _, acc), ys = jax.lax.scan(interval, carry, xs, length=n_steps)
@@ -253,6 +253,17 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
 
     (_, _, _, acc), _ = jax.lax.scan(run_block, carry, xs, length=n_steps // block)
     return acc, None
+
+
+def _batched_as(tree, like):
+    """``tree``, its values unchanged, batched (under ``jax.vmap``) along every axis that some
+    leaf of ``like`` is.  Why: a loop whose carry starts unbatched and comes out batched is
+    batched twice by vmap's rules for scan and while (once more per pass of their fixpoint),
+    for each vmap level; started as batched as it ends, once.  Tracing a search's group (64
+    gain sets × 7 scenarios, traced substeps) took 1.23 s instead of 1.87 s."""
+    seed = sum(jnp.ravel(v)[0] for v in jax.tree_util.tree_leaves(like))
+    same = seed == seed  # true or false, the select below returns its operand
+    return jax.tree_util.tree_map(lambda a: jnp.where(same, a, a), tree)
 
 
 def _any(flag, axes: tuple):
