@@ -108,10 +108,7 @@ def rollout(plant: PlantParams, controller: Controller, road: Road | RoadTable, 
     m = plant_matrices(plant)
     controller = split_gains(controller)
 
-    def field(x, w):  # an array (6,) in, an array out; a tuple of 6 in, a tuple out
-        if isinstance(x, tuple):
-            return field_components(m, controller, x, w)
-        return vector_field(m, controller, x, w)
+    field = _field_of(m, controller)
 
     def sample(x, t, at=None):
         if at is None:
@@ -124,7 +121,7 @@ def rollout(plant: PlantParams, controller: Controller, road: Road | RoadTable, 
         rows = nonlinear_rows(controller)
         jac = (LowRankJacobian.build(m.A0, dt / solver.substeps, rows)
                if isinstance(solver, Rosenbrock) and rows is not None else None)
-        acc, ys = _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
+        acc, ys = _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record,
                                    checkpoint_block, jac, n_observed, (m, controller))
         result = observer.finalize(acc, n_steps if n_observed is None else n_observed)
         xs, samples = ys if record else (None, None)
@@ -145,6 +142,17 @@ def rollout(plant: PlantParams, controller: Controller, road: Road | RoadTable, 
     return result, Trajectory(dt * jnp.arange(1, n_steps + 1), xs, samples)
 
 
+def _field_of(m, controller):
+    """The closed loop's ẋ = field(x, w) for plant matrices ``m`` and ``controller``: an array
+    (6,) in, an array out; a tuple of 6 in, a tuple out."""
+    def field(x, w):
+        if isinstance(x, tuple):
+            return field_components(m, controller, x, w)
+        return vector_field(m, controller, x, w)
+
+    return field
+
+
 def _observed(observer, acc, s, k, n_observed):
     """``acc`` with sample ``s`` (the (k+1)-th) folded in, unless it lies past ``n_observed``."""
     new = observer.update(acc, s)
@@ -153,14 +161,14 @@ def _observed(observer, acc, s, k, n_observed):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(k < n_observed, a, b), new, acc)
 
 
-def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record, block, jac=None,
-                     n_observed=None, inputs=()):
+def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block, jac, n_observed, inputs):
     """Scan over sample intervals, ``solver.substeps`` fixed steps each (RK4 or ROS2).  The
     road velocity at a step's end is carried into the next step (it is the next step's start),
     and within an interval the sinusoids' phasors are rotated by half steps
     (:class:`jaxsusp.roads.Phasors`); a :class:`RoadTable` gives those same values read off.
-    ``inputs``: the run's parameters (plant matrices, controller): the carry starts batched as
-    they are (:func:`_batched_as`)."""
+    ``inputs``: the run's plant matrices and controller (the field is theirs, and the carry
+    starts batched as they are: :func:`_batched_as`)."""
+    field = _field_of(*inputs)
     substeps = solver.substeps
     rk4 = isinstance(solver, RK4)
     refine = solver.refine if rk4 else 0
@@ -172,13 +180,13 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
         if table and isinstance(count, int) and count and road.substeps % count:
             raise ValueError(f"a table of {road.substeps} substeps serves no solver of {count}")
 
-    def step(x, h, w, wm, w1):  # x: the tuple of the 6 components (see the carry below)
+    def step(x, h, w, wm, w1, field=field):  # x: the tuple of the 6 components (see the carry below)
         if rk4:
             return rk4_step(field, x, h, w, wm, w1, solver.unroll_stages)
         return components(ros2_step(field, jnp.stack(x), h, w, w1, jac))
 
-    def advance(x, w, t0, row, count):
-        """(x, w) after one sample interval of ``count`` steps from ``x``."""
+    def advance(x, w, t0, row, count, field=field):
+        """(x, w) after one sample interval of ``count`` steps from ``x`` (of ``field``)."""
         static = isinstance(count, int)
         unroll = {"unroll": min(count, 8)} if static else {}
         h = dt / count
@@ -188,7 +196,7 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
 
             def body(j, x):
                 i = 2 * j * stride
-                return step(x, h, nodes[i], nodes[i + stride], nodes[i + 2 * stride])
+                return step(x, h, nodes[i], nodes[i + stride], nodes[i + 2 * stride], field)
 
             return jax.lax.fori_loop(0, count, body, x, **unroll), nodes[-1]
         rot = half_step_rotation(road, h)
@@ -200,7 +208,7 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
             z1 = zm.rotate(rot)
             w1 = velocity_from_phasors(road, z1, t + h)
             wm = velocity_from_phasors(road, zm, t + 0.5 * h) if rk4 else None
-            return step(x, h, w, wm, w1), w1, z1
+            return step(x, h, w, wm, w1, field), w1, z1
 
         x, w, _ = jax.lax.fori_loop(0, count, body, (x, w, Phasors.at(road, t0)), **unroll)
         return x, w
@@ -226,7 +234,25 @@ def _fixed_step_scan(field, sample, road, solver, observer, n_steps, dt, record,
             crossed = _any(c, solver.axes)
             if below is not None and not isinstance(substeps, int):
                 crossed = crossed & (substeps < below)
-            x, w = jax.lax.cond(crossed, again, lambda: (x, w))
+            if table and solver.axes:
+                # Few crossed (as in a batch of diverse gain sets, where someone crosses in
+                # almost every interval): repeat those members only, gathered from the batch.
+                axes, cap = solver.axes, _repeat_capacity(solver.axes)
+
+                def few():
+                    *ins, flat_c = _gathered((x0, w0, row, inputs, c), axes)
+                    idx = jnp.nonzero(flat_c, size=cap, fill_value=0)[0]
+                    fine = jax.vmap(lambda x0, w0, row, inp: advance(x0, w0, t0, row, refine * substeps,
+                                                                     _field_of(*inp)))(
+                        *jax.tree_util.tree_map(lambda a: a[idx], ins))
+                    pos = jnp.argmax(idx == _member_index(axes))
+                    return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a[pos], b), fine, (x, w))
+
+                n_crossed = jax.lax.psum(c.astype(jnp.int32), axes)
+                which = jnp.where(crossed, jnp.where(n_crossed <= cap, 1, 2), 0)
+                x, w = jax.lax.switch(which, [lambda: (x, w), few, again])
+            else:
+                x, w = jax.lax.cond(crossed, again, lambda: (x, w))
         s = sample(x, t0 + dt, row[1:]) if table else sample(x, t0 + dt)
         return (k + 1, x, w, _observed(observer, acc, s, k, n_observed)), ((jnp.stack(x), s) if record else None)
 
@@ -264,6 +290,37 @@ def _batched_as(tree, like):
     seed = sum(jnp.ravel(v)[0] for v in jax.tree_util.tree_leaves(like))
     same = seed == seed  # true or false, the select below returns its operand
     return jax.tree_util.tree_map(lambda a: jnp.where(same, a, a), tree)
+
+
+#: The repeat of crossing intervals gathers the members that crossed, up to 1/REPEAT_FRACTION of
+#: the batch (on each device; at least REPEAT_MIN); more than that, and it repeats the whole
+#: batch.  Measured against the whole-batch repeat alone, interleaved, load ~1.8: 800 diverse
+#: grid designs on the 7 train scenarios 13.2–17.0 s against 15.8–21.1 s; bench_sim 820
+#: against 599 design-sims/s at N = 256, 1547 against 1288 at N = 4096 (the same metrics to 1e-14).
+REPEAT_FRACTION = 8
+REPEAT_MIN = 8
+
+
+def _repeat_capacity(axes: tuple) -> int:
+    total = int(np.prod([jax.lax.axis_size(a) for a in axes]))
+    return min(total, max(REPEAT_MIN, total // REPEAT_FRACTION))
+
+
+def _gathered(tree, axes: tuple):
+    """Every leaf of ``tree`` over the whole batch of the named vmap ``axes`` (innermost first),
+    as one unbatched array with a leading axis of all members in :func:`_member_index` order."""
+    for a in axes:
+        tree = jax.tree_util.tree_map(lambda v, a=a: jax.lax.all_gather(v, a), tree)
+    return jax.tree_util.tree_map(lambda v: v.reshape((-1,) + v.shape[len(axes):]), tree)
+
+
+def _member_index(axes: tuple):
+    """This member's position in the batch of the named vmap ``axes`` (innermost first)."""
+    index, stride = 0, 1
+    for a in axes:
+        index = index + jax.lax.axis_index(a) * stride
+        stride *= jax.lax.axis_size(a)
+    return index
 
 
 def _any(flag, axes: tuple):

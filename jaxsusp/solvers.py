@@ -30,10 +30,11 @@ class RK4(eqx.Module):
     there, and RK4 loses its order at each crossing.  On road (25) those 58 crossings in 5 s set the error
     (a paper24-like set at 3 substeps: RMS acceleration 1.2e-6 off scipy; at 6, 12, 24
     substeps throughout 2.2e-7, 1.1e-7, 5.7e-8: first order).  A member takes the repeat only
-    where it crossed itself, so its result does not depend on its batch; but the repeat is
-    computed for the batch whenever any member crossed (``axes``: the names of the vmap axes
+    where it crossed itself, so its result does not depend on its batch; the repeat is
+    computed whenever any member of the batch crossed (``axes``: the names of the vmap axes
     of that batch; ``()``: the member's own decision, a real branch for one run and a select,
-    computed every interval, under an unnamed vmap).  That is cheap because the crossings of
+    computed every interval, under an unnamed vmap), for the members that crossed only
+    (gathered from the batch, up to an eighth of it) or, when more crossed, for all.  That is cheap because the crossings of
     similar gain sets cluster in time: 80 of 5000 intervals for 256 bench sets.  With
     ``refine_below``, only a count of substeps below it repeats: at finer steps the crossings'
     first-order error is already small (see ``jaxsusp.simulate.REFINE_BELOW``), and a batch of

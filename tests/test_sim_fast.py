@@ -287,3 +287,24 @@ def test_fine_steps_take_no_crossing_repeat(plant, road, reference):
         np.testing.assert_allclose(getattr(m, name)[0], float(getattr(plain, name)), rtol=1e-13)
     ref, _ = reference(("fast-fine",), plant, "fuzzy", K, road, duration=2.0)
     assert abs(float(m.rms_accel[0]) / ref["rms_accel"] - 1) < 1e-6
+
+
+def test_repeating_the_crossing_members_only_equals_repeating_the_batch(plant, road, monkeypatch):
+    """The repeat of crossing intervals, computed for the members that crossed only (gathered
+    from the batch) or for the whole batch, gives every member the same metrics: the choice
+    is the capacity of the gathered repeat (REPEAT_FRACTION, REPEAT_MIN), forced here both ways."""
+    import jaxsusp.rollout as rollout_module
+
+    K = _bench_like(24, seed=5) * np.linspace(0.6, 1.4, 24)[:, None, None]  # crossings spread out
+    assert set(solver_histogram(plant, K)) <= {"rk4x2", "rk4x3", "rk4x4"}
+    runs = []
+    for fraction, least in ((1, 1), (10**9, 1)):  # capacity: the whole batch, or one member
+        monkeypatch.setattr(rollout_module, "REPEAT_FRACTION", fraction)
+        monkeypatch.setattr(rollout_module, "REPEAT_MIN", least)
+        jax.clear_caches()  # the capacity is read when the program is traced
+        runs.append(js.simulate_batch(plant, K, road, duration=1.0))
+    jax.clear_caches()
+    for name in ("rms_accel", "wk_rms_accel", "rms_zs", "max_voltage", "max_force"):
+        a, b = (np.asarray(getattr(m, name)) for m in runs)
+        assert np.all(np.isfinite(a))
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)
