@@ -234,7 +234,7 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
             crossed = _any(c, solver.axes)
             if below is not None and not isinstance(substeps, int):
                 crossed = crossed & (substeps < below)
-            if table and solver.axes:
+            if table and solver.axes and _batch_size(solver.axes) >= REPEAT_GATHER_FROM:
                 # Few crossed (as in a batch of diverse gain sets, where someone crosses in
                 # almost every interval): repeat those members only, gathered from the batch.
                 axes, cap = solver.axes, _repeat_capacity(solver.axes)
@@ -299,10 +299,19 @@ def _batched_as(tree, like):
 #: against 599 design-sims/s at N = 256, 1547 against 1288 at N = 4096 (the same metrics to 1e-14).
 REPEAT_FRACTION = 8
 REPEAT_MIN = 8
+#: ... in batches of at least this many members per device.  In smaller ones the repeat costs
+#: its kernels' launches more than its arithmetic, and the gathered repeat, a third integrator
+#: in the program, costs tracing: a search's group (64 sets × 7 scenarios) traced in 1.95 s
+#: with it, 1.21 s without.
+REPEAT_GATHER_FROM = 128
+
+
+def _batch_size(axes: tuple) -> int:
+    return int(np.prod([jax.lax.axis_size(a) for a in axes]))
 
 
 def _repeat_capacity(axes: tuple) -> int:
-    total = int(np.prod([jax.lax.axis_size(a) for a in axes]))
+    total = _batch_size(axes)
     return min(total, max(REPEAT_MIN, total // REPEAT_FRACTION))
 
 

@@ -292,7 +292,8 @@ def test_fine_steps_take_no_crossing_repeat(plant, road, reference):
 def test_repeating_the_crossing_members_only_equals_repeating_the_batch(plant, road, monkeypatch):
     """The repeat of crossing intervals, computed for the members that crossed only (gathered
     from the batch) or for the whole batch, gives every member the same metrics: the choice
-    is the capacity of the gathered repeat (REPEAT_FRACTION, REPEAT_MIN), forced here both ways."""
+    is the capacity of the gathered repeat (REPEAT_FRACTION, REPEAT_MIN), forced here both ways
+    (and the gathered repeat for a batch below REPEAT_GATHER_FROM)."""
     import jaxsusp.rollout as rollout_module
 
     K = _bench_like(24, seed=5) * np.linspace(0.6, 1.4, 24)[:, None, None]  # crossings spread out
@@ -301,6 +302,7 @@ def test_repeating_the_crossing_members_only_equals_repeating_the_batch(plant, r
     for fraction, least in ((1, 1), (10**9, 1)):  # capacity: the whole batch, or one member
         monkeypatch.setattr(rollout_module, "REPEAT_FRACTION", fraction)
         monkeypatch.setattr(rollout_module, "REPEAT_MIN", least)
+        monkeypatch.setattr(rollout_module, "REPEAT_GATHER_FROM", 1)  # this small batch too
         jax.clear_caches()  # the capacity is read when the program is traced
         runs.append(js.simulate_batch(plant, K, road, duration=1.0))
     jax.clear_caches()
