@@ -152,9 +152,17 @@ def solver_histogram(p: PlantParams, K: Float[Array, "N 2 6"], dt: float = DEFAU
     return {k: c for _, k, c in rk4} | dict(rest)
 
 
+#: The smallest padded group.  Measured on the 7 train scenarios (paper24-like sets, 3
+#: substeps, best of 3, 2 host devices): groups of 1, 2, 4 and 8 sets took 0.15–0.20 s alike
+#: (the kernels' launches cost, not the members), 16 took 0.26 s, 32 0.47 s; a search traced a
+#: program for each of 2, 4 and 8 before (about 1.1 s each, every process).
+MIN_BUCKET = 8
+
+
 def _bucket(n: int, n_devices: int) -> int:
-    """Padded group size: powers of two up to 256, then multiples of 256; ≥ ``n_devices``."""
-    size = 1 << (n - 1).bit_length() if n <= 256 else -(-n // 256) * 256
+    """Padded group size: powers of two from MIN_BUCKET up to 256, then multiples of 256;
+    ≥ ``n_devices``."""
+    size = max(MIN_BUCKET, 1 << (n - 1).bit_length()) if n <= 256 else -(-n // 256) * 256
     return -(-size // n_devices) * n_devices
 
 
