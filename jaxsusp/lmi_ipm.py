@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import programs
 from .lmi_affine import AffineSDP, Unsupported, extract
 from .lmi_terms import (ALPHAS, blocks_at, chol, gershgorin, is_pd, logdet_terms, newton_step,
                         phi_change, split_blocks, support)
@@ -325,10 +326,11 @@ class BatchedSDP:
         B = phat.shape[0]
         k = _bucket(B) - B
         with jax.enable_x64(True):
-            out = _solve_batch(self._groups, self._c, self._G,
-                               jnp.asarray(np.concatenate([phat, np.repeat(phat[:1], k, 0)])),
-                               jnp.asarray(np.concatenate([start, np.repeat(start[:1], k, 0)])),
-                               self._sup, self._sup_G, self.sdp.m, self.opts)
+            out = programs.call(
+                _solve_batch, dict(groups=self._groups, c=self._c, G=self._G,
+                                   phat=jnp.asarray(np.concatenate([phat, np.repeat(phat[:1], k, 0)])),
+                                   start=jnp.asarray(np.concatenate([start, np.repeat(start[:1], k, 0)]))),
+                dict(sup=self._sup, sup_G=self._sup_G, m=self.sdp.m, opts=self.opts), "lmi")
             x, st, it, f0 = (np.asarray(a)[:B] for a in out)
         return Result(x, st, it, self.sdp.sign * f0)
 

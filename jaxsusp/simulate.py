@@ -31,6 +31,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, Float
 
+from . import programs
 from .config import require_x64
 from .controllers import Controller, FuzzyPDC, IdealForce
 from .errors import InputError
@@ -391,9 +392,12 @@ def simulate_batch(
         traced = r != _ADAPTIVE and size < STATIC_GROUP
         static = ("ros2" if r == _ROS2 else "rk4") if traced else int(r)
         steps = jnp.asarray(ROSENBROCK_SUBSTEPS if r == _ROS2 else max(r, 1))
-        m = _run_gains(p, _shard(K[padded]), _shard(eps[padded]), road if r == _ADAPTIVE else table,
-                       n, float(dt), steps, static, road_batched, plant_batched, paired, observed, dtype)
-        pending.append((idx, m))
+        m = programs.call(
+            _run_gains, dict(p=p, K=_shard(K[padded]), eps=_shard(eps[padded]), substeps=steps,
+                             road=road if r == _ADAPTIVE else table, n_observed=observed),
+            dict(n_steps=n, dt=float(dt), static_route=static, road_batched=road_batched,
+                 plant_batched=plant_batched, paired=paired, dtype=dtype), "simulate")
+        pending.append((idx, Metrics(*m)))
     for idx, m in pending:
         for field, arr in zip(out, m):
             field[..., idx] = np.asarray(arr)[..., : idx.size]

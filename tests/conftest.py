@@ -7,6 +7,9 @@ import jaxsusp
 # reused by the next run of the suite there; subprocesses inherit the variable).
 os.environ.setdefault("JAXSUSP_COMPILATION_CACHE",
                       os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".pytest_cache", "xla"))
+# Traced programs are not kept across processes here: tests change module constants at run
+# time (monkeypatch), which the program cache's key cannot see (jaxsusp/programs.py).
+os.environ.setdefault("JAXSUSP_PROGRAM_CACHE", "off")
 # Before any array exists: float64, and one XLA host device per core (as the CLI does).
 jaxsusp.configure()
 import pytest

@@ -1,0 +1,114 @@
+"""Traced programs kept on disk across processes (``jax.export``), beside the compiled ones.
+
+JAX's persistent compilation cache (:func:`jaxsusp.configure`) saves compiling, but every new
+process still traces each program again: the simulator's vmapped rollout took 0.6–2 s to
+trace per group size, and a warm ``jaxsusp grid`` 40 × 40 spent 5.5 s of its 56 s tracing.
+:func:`call` runs a jitted function from its exported StableHLO instead, stored under
+``<compilation cache>/programs`` and keyed by everything the trace depends on: the source of
+this package, the versions of jax, jaxlib, equinox and numpy, the static arguments, the
+dynamic arguments' tree, shapes, dtypes and shardings, the device count and platform, and
+float64.  A new process then loads the program (measured: 0.46 s against 1.01 s for a
+search group's first call, both with the compiled program cached), and the results are the
+same program's.
+
+What the key cannot see is a module constant changed at run time (a test's monkeypatch):
+``JAXSUSP_PROGRAM_CACHE=off`` turns this cache off (the test suite does), as does turning off
+the compilation cache; ``JAXSUSP_PROGRAM_CACHE=DIR`` keeps the programs in DIR instead.  Anything that fails here (no ``flatbuffers``, a program that does not
+export, an unreadable file) runs the function as it is: the cache only saves time.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+
+ENV = "JAXSUSP_PROGRAM_CACHE"
+_OFF = ("0", "off", "none", "false", "no")
+_memo: dict = {}
+
+
+def cache_dir() -> Path | None:
+    """Where programs are kept: ``JAXSUSP_PROGRAM_CACHE`` if it names a directory, else
+    ``programs`` in the compilation cache (:func:`jaxsusp.configure`); None when off."""
+    request = os.environ.get(ENV, "").strip()
+    if request.lower() in _OFF:
+        return None
+    if request:
+        return Path(request).expanduser()
+    xla = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    return Path(xla) / "programs" if xla else None
+
+
+@functools.cache
+def _source_digest() -> str:
+    """A digest of this package's source and of the libraries that trace it."""
+    import equinox
+    import jaxlib
+
+    h = hashlib.sha256()
+    for v in (jax.__version__, jaxlib.__version__, equinox.__version__, np.__version__):
+        h.update(v.encode() + b"\0")
+    root = Path(__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
+def _leaf_key(v) -> tuple:
+    sharding = getattr(v, "sharding", None)
+    spec = getattr(sharding, "spec", None)
+    dtype = v.dtype if hasattr(v, "dtype") else np.result_type(type(v))  # arrays, or Python scalars
+    return (np.shape(v), str(dtype), type(sharding).__name__, str(spec))
+
+
+def call(fun, dynamic: dict, statics: dict, name: str) -> list:
+    """``fun(**dynamic, **statics)``'s output leaves (a list), from a stored program if one
+    matches; ``fun`` is jitted with ``statics`` static.  ``name`` names the stored files."""
+    where = cache_dir()
+    leaves, tree = jax.tree_util.tree_flatten(dynamic)
+    if where is None:
+        return jax.tree_util.tree_leaves(fun(**dynamic, **statics))
+    key = hashlib.sha256(repr((
+        _source_digest(), name, sorted(statics.items()), str(tree), [_leaf_key(v) for v in leaves],
+        jax.device_count(), jax.default_backend(), bool(jax.config.jax_enable_x64),
+    )).encode()).hexdigest()
+    if key not in _memo:
+        _memo[key] = _load_or_export(fun, tree, leaves, statics, where / f"{name}-{key[:40]}.jaxexport")
+    run = _memo[key]
+    if run is None:  # it did not export: as it is
+        return jax.tree_util.tree_leaves(fun(**dynamic, **statics))
+    return list(run(*leaves))
+
+
+def _load_or_export(fun, tree, leaves, statics, path: Path):
+    """The jitted call of the stored program at ``path``, exported and written first if
+    there is none; None if it cannot be exported."""
+    try:
+        from jax import export
+
+        if path.is_file():
+            try:
+                return jax.jit(export.deserialize(bytearray(path.read_bytes())).call)
+            except Exception:  # noqa: BLE001 - a damaged or foreign file: export it again
+                pass
+
+        def flat(*values):
+            return tuple(jax.tree_util.tree_leaves(fun(**jax.tree_util.tree_unflatten(tree, values), **statics)))
+
+        exported = export.export(jax.jit(flat))(*leaves)
+        blob = exported.serialize()
+    except Exception:  # noqa: BLE001 - no flatbuffers, or a program export refuses
+        return None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_bytes(blob)
+        os.replace(tmp, path)  # whole or not at all, whoever writes it at the same time
+    except OSError:
+        pass
+    return jax.jit(exported.call)

@@ -1,0 +1,87 @@
+"""Traced programs kept across processes (jaxsusp.programs): stored once, loaded after, the
+same results as the function itself."""
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsusp as js
+from jaxsusp import programs
+
+
+@partial(jax.jit, static_argnames=("power",))
+def _poly(x, y, power):
+    return {"a": jnp.sum(x**power) + y, "b": x * y}
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch):
+    monkeypatch.setenv(programs.ENV, str(tmp_path))
+    monkeypatch.setattr(programs, "_memo", {})
+    return tmp_path
+
+
+def test_a_program_is_stored_once_and_loaded_after(store, monkeypatch):
+    x, y = jnp.arange(5.0), jnp.asarray(2.0)
+    first = programs.call(_poly, dict(x=x, y=y), dict(power=3), "poly")
+    files = list(store.glob("poly-*.jaxexport"))
+    assert len(files) == 1
+    direct = jax.tree_util.tree_leaves(_poly(x, y, power=3))
+    for a, b in zip(first, direct):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    # a new process (an empty memo) loads it: exporting again would fail here
+    monkeypatch.setattr(programs, "_memo", {})
+    monkeypatch.setattr(jax.export, "export", lambda *a, **k: (_ for _ in ()).throw(AssertionError("traced again")))
+    again = programs.call(_poly, dict(x=x, y=y), dict(power=3), "poly")
+    for a, b in zip(again, direct):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_other_statics_or_shapes_are_other_programs(store):
+    x, y = jnp.arange(5.0), jnp.asarray(2.0)
+    programs.call(_poly, dict(x=x, y=y), dict(power=3), "poly")
+    out = programs.call(_poly, dict(x=x, y=y), dict(power=2), "poly")
+    assert float(out[0]) == pytest.approx(float(jnp.sum(x**2) + 2.0))
+    programs.call(_poly, dict(x=jnp.arange(6.0), y=y), dict(power=2), "poly")
+    assert len(list(store.glob("poly-*.jaxexport"))) == 3
+
+
+def test_a_damaged_file_is_exported_again(store, monkeypatch):
+    x, y = jnp.arange(3.0), jnp.asarray(1.0)
+    programs.call(_poly, dict(x=x, y=y), dict(power=1), "poly")
+    (path,) = store.glob("poly-*.jaxexport")
+    path.write_bytes(b"not a program")
+    monkeypatch.setattr(programs, "_memo", {})
+    out = programs.call(_poly, dict(x=x, y=y), dict(power=1), "poly")
+    assert float(out[0]) == pytest.approx(4.0)
+    assert path.read_bytes() != b"not a program"
+
+
+def test_off_runs_the_function_itself(monkeypatch, tmp_path):
+    monkeypatch.setenv(programs.ENV, "off")
+    monkeypatch.setattr(programs, "_memo", {})
+    assert programs.cache_dir() is None
+    out = programs.call(_poly, dict(x=jnp.arange(3.0), y=jnp.asarray(1.0)), dict(power=1), "poly")
+    assert float(out[0]) == pytest.approx(4.0) and not programs._memo
+
+
+def test_simulation_from_stored_programs_is_the_same(store, plant, road):
+    """A batch simulated from stored programs (a second process's way) gives the metrics of
+    the simulator run directly, bit for bit."""
+    K = np.stack([js.load_gains("paper24"), js.load_gains("paper26"), 1.05 * js.load_gains("paper24")])
+    stored = js.simulate_batch(plant, K, road, duration=0.5)
+    loaded_from = sorted(store.glob("simulate-*.jaxexport"))
+    assert loaded_from
+    programs._memo.clear()
+    reloaded = js.simulate_batch(plant, K, road, duration=0.5)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(programs.ENV, "off")
+        direct = js.simulate_batch(plant, K, road, duration=0.5)
+    for name in direct._fields:
+        a, b, c = (np.asarray(getattr(m, name)) for m in (direct, stored, reloaded))
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
