@@ -109,7 +109,11 @@ def simulate(
         return flagged_metrics((), FLAG_UNSTABLE), None
     explicit = substeps is not None and sub > 0
     solver = RK4(sub) if explicit else _solver(int(_route(np.array([sub]), "implicit")[0]))
-    return _run_one(p, ctrl, road, solver, n, float(dt), bool(record))
+    if record:
+        return _run_one(p, ctrl, road, solver, n, float(dt), True)
+    leaves = programs.call(_run_one, dict(p=p, ctrl=ctrl, road=road),
+                           dict(solver=solver, n_steps=n, dt=float(dt), record=False), "simulate_one")
+    return Metrics(*leaves), None
 
 
 #: Route codes of :func:`_route`, beside RK4's substep count (> 0).
@@ -407,6 +411,9 @@ def simulate_batch(
 def batch_substeps(p: PlantParams, K: np.ndarray, dt: float, plant_batched: bool = False) -> np.ndarray:
     """Substeps per gain set ``(N,)`` over every plant of a stack: the stiffest plant sets the
     step; unstable (−1) or too stiff (0) on any plant decides the member."""
+    # numpy leaves: the plant matrices are then built by numpy arithmetic, not by one JAX
+    # dispatch per scalar operation (0.17 s a search generation, 7 plants, before)
+    p = jax.tree_util.tree_map(np.asarray, p)
     plants = ([jax.tree_util.tree_map(lambda v, i=i: v[i], p) for i in range(_leading(p))]
               if plant_batched else [p])
     per_plant = np.array([substeps_for(q, K, dt) for q in plants])

@@ -9,6 +9,7 @@ the worst saturation and certificate violation, and whether every envelope const
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 from jaxsusp.controllers import PRESETS, Passive, Skyhook, load_gains
@@ -44,6 +45,7 @@ def ideal_force_summary(ctrl, setup: EvalSetup) -> dict:
 
     sset = setup.scenario_set()
     runs = [simulate(sc.params(), ctrl, sc.road.build(), sc.duration, setup.dt)[0] for sc in sset]
+    runs = jax.device_get(runs)  # one transfer, not one per number (2.2 s a search, before)
     m = Metrics(*(np.array([[float(getattr(r, f))] for r in runs]) for f in Metrics._fields))
     return _summary(m, 0, sset, setup.envelope, envelope_margins(m, sset, setup.envelope))
 
