@@ -295,6 +295,7 @@ def test_repeating_the_crossing_members_only_equals_repeating_the_batch(plant, r
     is the capacity of the gathered repeat (REPEAT_FRACTION, REPEAT_MIN), forced here both ways
     (and the gathered repeat for a batch below REPEAT_GATHER_FROM)."""
     import jaxsusp.rollout as rollout_module
+    from jaxsusp.simulate import _run_gains as run_gains
 
     K = _bench_like(24, seed=5) * np.linspace(0.6, 1.4, 24)[:, None, None]  # crossings spread out
     assert set(solver_histogram(plant, K)) <= {"rk4x2", "rk4x3", "rk4x4"}
@@ -303,9 +304,9 @@ def test_repeating_the_crossing_members_only_equals_repeating_the_batch(plant, r
         monkeypatch.setattr(rollout_module, "REPEAT_FRACTION", fraction)
         monkeypatch.setattr(rollout_module, "REPEAT_MIN", least)
         monkeypatch.setattr(rollout_module, "REPEAT_GATHER_FROM", 1)  # this small batch too
-        jax.clear_caches()  # the capacity is read when the program is traced
+        run_gains.clear_cache()  # the capacity is read when the program is traced
         runs.append(js.simulate_batch(plant, K, road, duration=1.0))
-    jax.clear_caches()
+    run_gains.clear_cache()
     for name in ("rms_accel", "wk_rms_accel", "rms_zs", "max_voltage", "max_force"):
         a, b = (np.asarray(getattr(m, name)) for m in runs)
         assert np.all(np.isfinite(a))
