@@ -294,15 +294,16 @@ def _batched_as(tree, like):
 
 #: The repeat of crossing intervals gathers the members that crossed, up to 1/REPEAT_FRACTION of
 #: the batch (on each device; at least REPEAT_MIN); more than that, and it repeats the whole
-#: batch.  Measured against the whole-batch repeat alone, interleaved, load ~1.8: 800 diverse
-#: grid designs on the 7 train scenarios 13.2–17.0 s against 15.8–21.1 s; bench_sim 820
-#: against 599 design-sims/s at N = 256, 1547 against 1288 at N = 4096 (the same metrics to 1e-14).
+#: batch.  Measured against the whole-batch repeat alone, four interleaved pairs, load ~1.8:
+#: 800 diverse grid designs on the 7 train scenarios 13.2–17.0 s against 15.8–21.1 s (the same
+#: metrics to 1e-14).  On bench_sim's alike sets, which cross together, no difference on a
+#: quiet machine (2080–2134 against 2071–2163 design-sims/s at N = 4096, best of 5, 3 rounds).
 REPEAT_FRACTION = 8
 REPEAT_MIN = 8
 #: ... in batches of at least this many members per device.  In smaller ones the repeat costs
 #: its kernels' launches more than its arithmetic, and the gathered repeat, a third integrator
-#: in the program, costs tracing: a search's group (64 sets × 7 scenarios) traced in 1.95 s
-#: with it, 1.21 s without.
+#: in the program, costs tracing: a group of 64 sets × 7 scenarios traced in 1.95 s with it,
+#: 1.21 s without (a search generation's groups, at most 32 × 7, stay below this).
 REPEAT_GATHER_FROM = 128
 
 
