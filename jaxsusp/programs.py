@@ -13,8 +13,9 @@ same program's.
 
 What the key cannot see is a module constant changed at run time (a test's monkeypatch):
 ``JAXSUSP_PROGRAM_CACHE=off`` turns this cache off (the test suite does), as does turning off
-the compilation cache; ``JAXSUSP_PROGRAM_CACHE=DIR`` keeps the programs in DIR instead.  Anything that fails here (no ``flatbuffers``, a program that does not
-export, an unreadable file) runs the function as it is: the cache only saves time.
+the compilation cache; ``JAXSUSP_PROGRAM_CACHE=DIR`` keeps the programs in DIR instead.
+Anything that fails here (no ``flatbuffers``, a program that does not export, an unreadable
+file) runs the function as it is: the cache only saves time.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from pathlib import Path
 
 import jax
 import numpy as np
+
+from .io import write_atomic
 
 ENV = "JAXSUSP_PROGRAM_CACHE"
 _OFF = ("0", "off", "none", "false", "no")
@@ -71,16 +74,16 @@ def call(fun, dynamic: dict, statics: dict, name: str) -> list:
     matches; ``fun`` is jitted with ``statics`` static.  ``name`` names the stored files."""
     where = cache_dir()
     leaves, tree = jax.tree_util.tree_flatten(dynamic)
-    if where is None:
-        return jax.tree_util.tree_leaves(fun(**dynamic, **statics))
-    key = hashlib.sha256(repr((
-        _source_digest(), name, sorted(statics.items()), str(tree), [_leaf_key(v) for v in leaves],
-        jax.device_count(), jax.default_backend(), bool(jax.config.jax_enable_x64),
-    )).encode()).hexdigest()
-    if key not in _memo:
-        _memo[key] = _load_or_export(fun, tree, leaves, statics, where / f"{name}-{key[:40]}.jaxexport")
-    run = _memo[key]
-    if run is None:  # it did not export: as it is
+    run = None
+    if where is not None:
+        key = hashlib.sha256(repr((
+            _source_digest(), name, sorted(statics.items()), str(tree), [_leaf_key(v) for v in leaves],
+            jax.device_count(), jax.default_backend(), bool(jax.config.jax_enable_x64),
+        )).encode()).hexdigest()
+        if key not in _memo:
+            _memo[key] = _load_or_export(fun, tree, leaves, statics, where / f"{name}-{key[:40]}.jaxexport")
+        run = _memo[key]
+    if run is None:  # off, or it did not export: the function as it is
         return jax.tree_util.tree_leaves(fun(**dynamic, **statics))
     return list(run(*leaves))
 
@@ -105,10 +108,7 @@ def _load_or_export(fun, tree, leaves, statics, path: Path):
     except Exception:  # noqa: BLE001 - no flatbuffers, or a program export refuses
         return None
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_bytes(blob)
-        os.replace(tmp, path)  # whole or not at all, whoever writes it at the same time
+        write_atomic(path, blob)  # whole or not at all, whoever writes it at the same time
     except OSError:
         pass
     return jax.jit(exported.call)

@@ -285,8 +285,8 @@ def _batched_as(tree, like):
     """``tree``, its values unchanged, batched (under ``jax.vmap``) along every axis that some
     leaf of ``like`` is.  Why: a loop whose carry starts unbatched and comes out batched is
     batched twice by vmap's rules for scan and while (once more per pass of their fixpoint),
-    for each vmap level; started as batched as it ends, once.  Tracing a search's group (64
-    gain sets × 7 scenarios, traced substeps) took 1.23 s instead of 1.87 s."""
+    for each vmap level; started as batched as it ends, once.  Tracing a group of 64 gain
+    sets × 7 scenarios (traced substeps) took 1.21 s instead of 1.87 s."""
     seed = sum(jnp.ravel(v)[0] for v in jax.tree_util.tree_leaves(like))
     same = seed == seed  # true or false, the select below returns its operand
     return jax.tree_util.tree_map(lambda a: jnp.where(same, a, a), tree)

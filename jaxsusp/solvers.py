@@ -34,8 +34,9 @@ class RK4(eqx.Module):
     computed whenever any member of the batch crossed (``axes``: the names of the vmap axes
     of that batch; ``()``: the member's own decision, a real branch for one run and a select,
     computed every interval, under an unnamed vmap), for the members that crossed only
-    (gathered from a batch of 128 or more per device, up to an eighth of it) or for all.  That is cheap because the crossings of
-    similar gain sets cluster in time: 80 of 5000 intervals for 256 bench sets.  With
+    (gathered from a batch of 128 or more per device, up to an eighth of it) or for all.
+    That is cheap because the crossings of similar gain sets cluster in time: 80 of 5000
+    intervals for 256 bench sets.  With
     ``refine_below``, only a count of substeps below it repeats: at finer steps the crossings'
     first-order error is already small (see ``jaxsusp.simulate.REFINE_BELOW``), and a batch of
     diverse gain sets, in which some member crosses in almost every interval, paid the repeat
