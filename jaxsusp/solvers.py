@@ -87,7 +87,7 @@ def rk4_step(field, x, h, w0, wm, w1, unroll: bool = False):
         x⁺ = x + h/6·(k1 + 2k2 + 2k3 + k4).
 
     ``x`` is an array or a pytree of arrays (the rollout gives the tuple of the 6 state
-    components); ``field`` returns the same structure.  The four stages run as a loop of 4
+    components); ``field`` returns the same structure.  The two middle stages run as a loop
     (``fori_loop``, static bounds: differentiable) carrying k and the weighted sum, so that
     XLA materialises each stage's k: unrolled, XLA on a CPU fuses the whole step into each
     component's kernel and recomputes every earlier stage in every later one (the fused code
@@ -108,12 +108,18 @@ def rk4_step(field, x, h, w0, wm, w1, unroll: bool = False):
                    jnp.asarray(w1, dtype)])
 
     def stage(s, carry):
-        k, total = carry  # k_{s−1} (zero before the first stage), Σ weights·k so far
+        k, total = carry  # k_{s−1}, Σ weights·k so far
         k = field(tm(lambda y, q: y + c[s] * q, x, k), w[s])
-        return k, tm(lambda t, q: t + weight[s] * q, total, k)  # 0 + 1·k1 is k1 exactly
+        return k, tm(lambda t, q: t + weight[s] * q, total, k)
 
-    zero = tm(jnp.zeros_like, x)
-    _, total = jax.lax.fori_loop(0, 4, stage, (zero, zero), unroll=unroll)
+    # The first and last stages outside the loop: a loop from zeros had each step copy a
+    # broadcast zero into its 12 carried arrays, and each pass through the loop copies its
+    # carried k (the next k reads them all); the middle two stages in the loop keep the stages
+    # apart (measured, 4096 paper24-like sets, road (25): 2426–2468 against 2109–2150
+    # design-sims/s, metrics within 5.5e-16 relative: the rounding of another fusion)
+    k1 = field(x, w[0])  # x + 0·k is x, and 0 + 1·k1 is k1
+    k3, total = jax.lax.fori_loop(1, 3, stage, (k1, k1), unroll=unroll)
+    _, total = stage(3, (k3, total))
     return tm(lambda y, t: y + (h / 6.0) * t, x, total)
 
 

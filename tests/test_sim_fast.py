@@ -161,7 +161,7 @@ def test_elementwise_field_is_the_matrix_form(plant):
 
 
 def test_rk4_stage_loop_is_the_textbook_step(plant):
-    """rk4_step (its stages a loop of 4, on an array or a tuple state) gives the textbook
+    """rk4_step (its middle stages a loop, on an array or a tuple state) gives the textbook
     RK4 step x + h/6·(k1 + 2k2 + 2k3 + k4) to rounding, and jax.grad goes through it."""
     from jaxsusp.solvers import rk4_step
 
