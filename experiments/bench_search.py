@@ -6,9 +6,10 @@ and simulation, the first generation (JAX compilation, worker start) apart from 
 The simulation time is split into JAX compilation (tracing, lowering and XLA compilation,
 from jax.monitoring's compile events) and the rest, per generation, and each generation's
 solver histogram (members per RK4 substep count / stiff path, over the horizon's plants) is
-recorded.  Prints one JSON object and writes it to results/bench_search.json.
+recorded.  Prints the device and a summary, writes results/bench_search.json; ``--json``
+prints one JSON line; ``--quick``: 8 designs × 2 generations.
 
-    .venv/bin/python experiments/bench_search.py [--population 16] [--generations 4] [--synth backend=jax]
+    .venv/bin/python experiments/bench_search.py [--quick] [--json] [--population 16] [--generations 4] [--synth backend=jax]
 """
 
 from __future__ import annotations
@@ -81,14 +82,18 @@ def _path_costs(setup, K, eps, size: int = 8, repeats: int = 2) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--population", type=int, default=16)
-    ap.add_argument("--generations", type=int, default=4)
+    ap.add_argument("--population", type=int, help="designs per generation (default 16, quick 8)")
+    ap.add_argument("--generations", type=int, help="generations (default 4, quick 2)")
+    ap.add_argument("--quick", action="store_true", help="8 designs x 2 generations (a smoke run)")
+    ap.add_argument("--json", action="store_true", help="print one JSON line")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--scenarios", default="train", help="scenario set (preset or file)")
     ap.add_argument("--synth", action="append", default=[], metavar="NAME=VALUE",
                     help="synthesis option, e.g. backend=jax (repeatable)")
     ap.add_argument("--out", default="results/bench_search.json")
     args = ap.parse_args()
+    args.population = args.population or (8 if args.quick else 16)
+    args.generations = args.generations or (2 if args.quick else 4)
     synth = ev.check_synth_options(dict(o.split("=", 1) for o in args.synth))
     cfg = SearchConfig(generations=args.generations, population=args.population, seed=0,
                        scenarios=args.scenarios, synth_options=synth)
@@ -156,9 +161,20 @@ def main() -> None:
         "device": str(jax.devices()[0].platform), "n_devices": jax.local_device_count(),
         "machine": {"cpus": len(os.sched_getaffinity(0)), "python": platform.python_version()},
     }
-    print(json.dumps(nan_to_none(out)))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, out)
+    if args.json:
+        print(json.dumps(nan_to_none(out)))
+        return
+    c = out["last_generation_member_costs"]
+    print(f"device: {out['device']} x{out['n_devices']} ({out['machine']}), {out['workers']} solve workers, "
+          f"scenarios {args.scenarios}, synthesis {synth or 'default'}")
+    print(f"{n} evaluations in {out['seconds']} s: {out['evaluations_per_second']} evaluations/s, "
+          f"{out['evaluations_per_second_after_first_generation']}/s after the first generation "
+          f"({out['first_generation_s']} s, the pool's start {out['pool_start_s']} s)")
+    print(f"simulation {out['simulation_s']} s (compilation {out['simulation_compile_s']} s), "
+          f"mean solve {out['mean_solve_s']} s a design; costliest member of the last generation "
+          f"{c.get('max_vs_median')}x the median; {out['ok']} ok; written {args.out}")
 
 
 if __name__ == "__main__":

@@ -100,11 +100,11 @@ def test_bench_lmi_quick(tmp_path):
 
 
 def test_bench_search_small(tmp_path):
-    """The search benchmark (no --quick: its size options make it short): evaluations are
-    population × generations, the rate is evaluations over time, the file equals the line."""
+    """The search benchmark (its size options make it short): evaluations are population ×
+    generations, the rate is evaluations over time, the file equals the ``--json`` line."""
     out = tmp_path / "search.json"
     r = run_script("bench_search.py", "--population", "4", "--generations", "1", "--workers", "1",
-                   "--scenarios", SCENARIOS, "--out", str(out), cwd=tmp_path)
+                   "--scenarios", SCENARIOS, "--out", str(out), "--json", cwd=tmp_path)
     line = json.loads(r.stdout.strip().splitlines()[-1])
     assert json.loads(out.read_text()) == line
     assert line["evaluations"] == 4 and line["workers"] == 1 and 0 <= line["ok"] <= 4
