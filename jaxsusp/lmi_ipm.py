@@ -273,8 +273,20 @@ def _solve_batch(groups, c, G, phat, start, sup, sup_G, m: int, opts: IPMOptions
 #: Chunks of 8 (the smallest bucket, so one compiled shape per formulation): 100 two-stage
 #: designs, interleaved runs, median 49.7 designs/s against 45.1 (16) and 40.5 (32); stage 1
 #: alone 0.62-0.66 s against 0.70-0.72 s for 64 points (a vmapped loop runs as long as its
-#: slowest member, and smaller chunks wait less)
+#: slowest member, and smaller chunks wait less).
+#: Why large batches hang: jaxlib 0.10's LAPACK kernels (the Cholesky factor here) split a
+#: large enough batch over XLA's intra-op thread pool and wait for the parts, and when the
+#: pool's threads are all taken by running programs nothing runs them (gdb on a hung run:
+#: two threads in ``CholeskyFactorization`` → ``ParallelBatchMap``, the others blocked in
+#: ``Execute``).  Two programs running side by side, each factoring a stack: 8 × 36², 12 × 36²,
+#: 16 × 36² and 128 × 9² returned, 32 × 36² and 8 × 72² hung; chunks of 16 on both devices hung
+#: in their first solve (16 × 36², 166 KB).  With chunks of 8 the engine's formulations
+#: factor 8 × 24² (certify) to 8 × 41² (the weighted criterion, 108 KB, which ran: 40 points,
+#: twice), and ``tests/test_lmi_ipm.py`` keeps each of them below :data:`MAX_FACTOR_BYTES`.
 CHUNK = 8
+#: Bytes of one chunk's Newton systems, at most: above the largest seen to return, below the
+#: smallest seen to hang.
+MAX_FACTOR_BYTES = 120_000
 
 
 def _bucket(b: int) -> int:

@@ -199,3 +199,21 @@ def test_certify_paper24_matches_clarabel():
     for s in got:
         assert s.gamma == pytest.approx(ref.gamma, rel=1e-3)
     assert got[0].status is Status.VERIFIED
+
+
+def test_every_formulation_factors_a_chunk_below_the_hang_size():
+    """A chunk's Newton systems (CHUNK × (n+1)², float64) stay below MAX_FACTOR_BYTES for
+    every formulation the engine solves (each criterion, with and without the ellipsoid
+    bound, and certify): larger stacks make jaxlib's LAPACK split them over a thread pool
+    that running programs can hold, and the solve hangs (see lmi_ipm.CHUNK)."""
+    from jaxsusp.lmi_ipm import CHUNK, MAX_FACTOR_BYTES, _bucket
+    from jaxsusp.synthesis import CRITERIA, CertifyProblem, DesignProblem
+
+    E = DesignProblem(backend="cvxpy").engine
+    forms = [E.problem("min_gamma", ellipsoid=ell) for ell in (False, True)]
+    forms += [E.problem(c, b, gamma_cap=True, ellipsoid=ell) for c, b in CRITERIA.items() for ell in (False, True)]
+    forms.append(CertifyProblem(backend="cvxpy").engine.problem("min_gamma"))
+    sizes = [(f.key, f.ellipsoid, extract(f.problem).n + 1) for f in forms]
+    assert len(sizes) == 2 * len(CRITERIA) + 3 and max(n for *_, n in sizes) > 36  # weighted: 41
+    for key, ellipsoid, n in sizes:
+        assert _bucket(CHUNK) * n * n * 8 <= MAX_FACTOR_BYTES, (key, ellipsoid, n)
