@@ -170,6 +170,7 @@ def test_chunks_run_on_every_device_with_the_answers_of_one(stage1, monkeypatch)
     np.testing.assert_array_equal(both.x[8:], res.x)
     np.testing.assert_allclose(both.x[:8][::-1], res.x, rtol=0, atol=1e-9 * np.max(np.abs(res.x)))
 
+
 def test_verify_many_equals_one_at_a_time(engines):
     """The stacked check gives each certificate the numbers of the one-point check."""
     _, C = engines
