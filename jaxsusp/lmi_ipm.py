@@ -277,7 +277,7 @@ def _solve_batch(groups, c, G, phat, start, sup, sup_G, m: int, opts: IPMOptions
 #: Why large batches hang: jaxlib 0.10's LAPACK kernels (the Cholesky factor here) split a
 #: large enough batch over XLA's intra-op thread pool and wait for the parts, and when the
 #: pool's threads are all taken by running programs nothing runs them (gdb on a hung run:
-#: two threads in ``CholeskyFactorization`` → ``ParallelBatchMap``, the others blocked in
+#: two threads in ``CholeskyFactorization`` → ``ParallelBatchMap``, two more blocked in
 #: ``Execute``).  Two programs running side by side, each factoring a stack: 8 × 36², 12 × 36²,
 #: 16 × 36² and 128 × 9² returned, 32 × 36² and 8 × 72² hung; chunks of 16 on both devices hung
 #: in their first solve (16 × 36², 166 KB).  With chunks of 8 the engine's formulations
