@@ -14,6 +14,9 @@ always blow up — saturation bounds the error and paper26 at 1.35× the limit r
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
 from .model import input_matrix, membership, state_matrix
@@ -82,18 +85,43 @@ def is_unstable(eigenvalues: np.ndarray) -> np.ndarray:
 def closed_loop_eigenvalues(p: PlantParams, K: np.ndarray, n_f: int = 3) -> np.ndarray:
     """Eigenvalues of A(f) + B2·K_h(f) and of A(f), f on ``n_f`` points of [f_min, f_max].
 
-    ``K`` has shape ``(..., 2, 6)``; the result has shape ``(..., 2·n_f·6)``.
+    ``K`` has shape ``(..., 2, 6)``; the result has shape ``(..., 2·n_f·6)``.  The open loop
+    A(f) is the same for every gain set: its eigenvalues are computed once per f and
+    broadcast (computed per set, they were half of the 112 ms this took for 4096 sets, 8 %
+    of that batch's whole simulation in float64 and 12 % in float32).
     """
     K = np.asarray(K, dtype=float)
     B2 = np.asarray(input_matrix(p))
-    mats = []
+    loops, opens = [], []
     for f in np.linspace(float(p.fmin), float(p.fmax), n_f):
         A = np.asarray(state_matrix(p, f))
         h1 = float(membership(p, f))
         Kh = h1 * K[..., 0, :] + (1.0 - h1) * K[..., 1, :]
-        mats.append(A + B2 * Kh[..., None, :])
-        mats.append(np.broadcast_to(A, K.shape[:-2] + (6, 6)))
-    return np.concatenate([np.linalg.eigvals(m) for m in mats], axis=-1)
+        loops.append(A + B2 * Kh[..., None, :])
+        opens.append(np.broadcast_to(np.linalg.eigvals(A), K.shape[:-2] + (6,)))
+    closed = _eigvals(np.stack(loops))
+    return np.concatenate([e for pair in zip(closed, opens) for e in pair], axis=-1)
+
+
+#: Stacks of at least this many matrices are split over threads (numpy's LAPACK loop
+#: releases the GIL): 12288 6×6 eigenvalue problems took 37 ms on two threads against 61 ms
+#: on one.
+THREADED_FROM = 2048
+_pool: dict = {}  # pid → its executor (a forked child gets its own: the parent's threads are not in it)
+
+
+def _eigvals(M: np.ndarray) -> np.ndarray:
+    """``np.linalg.eigvals`` of a stack (..., n, n), split over the CPU's threads when large."""
+    flat = M.reshape((-1,) + M.shape[-2:])
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    workers = min(cores, 8)
+    if flat.shape[0] < THREADED_FROM or workers < 2:
+        return np.linalg.eigvals(M)
+    pool = _pool.get(os.getpid())
+    if pool is None:
+        pool = _pool[os.getpid()] = ThreadPoolExecutor(workers, thread_name_prefix="jaxsusp-eig")
+    parts = list(pool.map(np.linalg.eigvals, np.array_split(flat, workers)))
+    return np.concatenate(parts).reshape(M.shape[:-1])
 
 
 #: Allowed substep counts: powers of two and 1.5 times them, up to MAX_SUBSTEPS.

@@ -169,3 +169,53 @@ def test_rk4_stability_table_equals_the_full_grid_scan():
     np.testing.assert_array_equal(fast, r[np.maximum(first - 1, 0)])
     np.testing.assert_array_equal(theta, _THETA)
     assert _RSTAR[0] == pytest.approx(2 * np.sqrt(2)) and abs(_RSTAR[-1] - 2.785) < 1e-3  # RK4's real-axis limit
+
+
+def _direct_spectra(p, K, n_f=3):
+    """Every matrix's eigenvalues computed on its own (the per-set form the step-size rule had)."""
+    B2 = np.asarray(input_matrix(p))
+    out = []
+    for f in np.linspace(p.fmin, p.fmax, n_f):
+        A = np.asarray(state_matrix(p, f))
+        h1 = float(np.clip((p.fmax - f) / (p.fmax - p.fmin), 0.0, 1.0))
+        for k in K:
+            out.append(np.linalg.eigvals(A + B2 * (h1 * k[0] + (1 - h1) * k[1])[None, :]))
+            out.append(np.linalg.eigvals(A))
+    return np.stack(out).reshape(n_f, len(K), 2, 6).transpose(1, 0, 2, 3).reshape(len(K), -1)
+
+
+@pytest.mark.parametrize("n", [5, 2100])
+def test_step_size_spectra_equal_one_eigenvalue_problem_per_matrix(n, monkeypatch):
+    """The open loop's eigenvalues computed once and the closed loops' split over threads
+    (2100 sets: above the threading size) are each set's own eigenvalues, in the same order."""
+    from jaxsusp import stepsize
+
+    monkeypatch.setattr(stepsize, "THREADED_FROM", 2048)
+    p = js.plant_params()
+    rng = np.random.default_rng(3)
+    K = js.load_gains("paper24")[None] * (1 + 0.05 * rng.standard_normal((n, 2, 6)))
+    got = stepsize.closed_loop_eigenvalues(p, K)
+    want = _direct_spectra(p, K)
+    # the same LAPACK routine on the same matrices: equal but for the order of each set's pairs
+    np.testing.assert_allclose(np.sort_complex(got.reshape(n, 6, 6)), np.sort_complex(want.reshape(n, 6, 6)),
+                               rtol=1e-12, atol=1e-9)
+
+
+def test_threaded_spectra_in_a_forked_child():
+    """A child forked after the parent split a stack over threads gets its own threads (the
+    parent's are not in it) and the same eigenvalues."""
+    import multiprocessing
+
+    from jaxsusp import stepsize
+
+    M = np.random.default_rng(0).standard_normal((stepsize.THREADED_FROM + 10, 6, 6))
+    want = stepsize._eigvals(M)
+    ctx = multiprocessing.get_context("fork")
+    q = ctx.Queue()
+    child = ctx.Process(target=lambda: q.put(np.array_equal(stepsize._eigvals(M), want)))
+    child.start()
+    child.join(60)
+    alive = child.is_alive()
+    if alive:
+        child.kill()
+    assert not alive and child.exitcode == 0 and q.get(timeout=5)
