@@ -66,7 +66,7 @@ class Observer(eqx.Module):
         ...
 
 
-#: What :class:`Accumulator` packs, in order: sums of squares, peaks (maxima; a minimum is
+#: What :class:`Accumulator` holds, in order: sums of squares, peaks (maxima; a minimum is
 #: kept as the maximum of the negated value) and counts of samples.
 SUMS = ("accel2", "wk2", "zs2", "tyre2", "tyre_ratio2", "w2")
 PEAKS = ("accel", "zs", "deflection", "tyre", "force", "voltage", "f_max", "h1_max",
@@ -75,23 +75,29 @@ COUNTS = ("tyre_lift", "saturated", "outside_ts", "outside_cert")
 
 
 class Accumulator(NamedTuple):
-    """The running sums, peaks and counts of one run, packed by kind into an array each
-    (names: :data:`SUMS`, :data:`PEAKS`, :data:`COUNTS`).
+    """The running sums, peaks and counts of one run, one scalar each, grouped by kind in
+    tuples (names: :data:`SUMS`, :data:`PEAKS`, :data:`COUNTS`).
 
-    Why packed: XLA on a CPU runs each array of the scan's carry as a kernel of its own, and
-    23 scalars per run made the per-sample fold cost as much as 4 vector-field evaluations
-    (a quarter of the whole loop at 3 RK4 substeps, measured at N = 1024); packed, the fold
-    is a few kernels.  NaN propagates through sums and maxima as before.
+    Why scalars and not an array per kind: under ``jax.vmap`` an array per kind is an (N, k)
+    carry, and XLA on a CPU folded each sample into it with a kernel that interleaves k
+    columns into rows (the peaks' was the costliest kernel of a sample interval in a
+    ``jax.profiler`` trace).  As scalars each is a contiguous (N,) array and a kernel of its
+    own: 4096 paper24-like sets on road (25), best of 3, two rounds, 3109–3118 against
+    2766–2819 design-sims/s in float64 and 5942–5951 against 4729–4833 in float32; a search
+    generation (24 sets on ``train``) 0.27 s either way.  (Packed was the faster form when
+    the RK4 stages were a matrix product: 23 separate scalars then cost as much as 4
+    vector-field evaluations per sample, at N = 1024.)  The W_k filter's state stays an
+    array (as scalars: no faster).  NaN propagates through sums and maxima.
     """
 
-    sums: jnp.ndarray  #: (len(SUMS),) float
-    peaks: jnp.ndarray  #: (len(PEAKS),) float, from −inf
-    counts: jnp.ndarray  #: (len(COUNTS),) int
+    sums: tuple  #: len(SUMS) float scalars
+    peaks: tuple  #: len(PEAKS) float scalars, from −inf
+    counts: tuple  #: len(COUNTS) int scalars
     wk_state: jnp.ndarray  #: W_k filter state (n,)
     all_finite: jnp.ndarray
 
     def get(self, name: str):
-        """One packed entry by its name (a minimum by its ``neg_`` name, negated back)."""
+        """One entry by its name (a minimum by its ``neg_`` name, negated back)."""
         for names, arr in ((SUMS, self.sums), (PEAKS, self.peaks), (COUNTS, self.counts)):
             if name in names:
                 return arr[names.index(name)]
@@ -156,10 +162,11 @@ class MetricsObserver(Observer):
 
     def init(self) -> Accumulator:
         # Peaks start at 0 for magnitudes and at −inf for the signed extremes (f, h1, and the
-        # negated minima), as the unpacked accumulator did.
+        # negated minima).
         start = [0.0] * 6 + [-np.inf] * 5
         return Accumulator(
-            sums=jnp.zeros(len(SUMS)), peaks=jnp.asarray(start), counts=jnp.zeros(len(COUNTS), int),
+            sums=tuple(jnp.zeros(()) for _ in SUMS), peaks=tuple(jnp.asarray(v) for v in start),
+            counts=tuple(jnp.zeros((), int) for _ in COUNTS),
             wk_state=jnp.zeros(np.shape(self.wk.Ad)[0]), all_finite=jnp.asarray(True),
         )
 
@@ -167,13 +174,15 @@ class MetricsObserver(Observer):
         """Fold one sample in.  NaN propagates through sums and maxima, and clears ``all_finite``."""
         finite = s.finite & jnp.isfinite(s.accel) & jnp.isfinite(s.voltage)
         wk_state, wk_accel = _wk_step(acc.wk_state, s.accel, self.wk)
-        sums = jnp.stack([s.accel**2, wk_accel**2, s.zs**2, s.tyre_load**2, s.tyre_ratio**2,
-                          s.road_velocity**2])
-        peaks = jnp.stack([jnp.abs(s.accel), jnp.abs(s.zs), jnp.abs(s.deflection), jnp.abs(s.tyre_load),
-                           jnp.abs(s.force), jnp.abs(s.voltage), s.f, s.h1, -s.sqrt_arg, -s.f, -s.h1])
-        counts = jnp.stack([s.tyre_lift, s.saturated, s.outside_ts, s.outside_cert]).astype(acc.counts.dtype)
+        sums = (s.accel**2, wk_accel**2, s.zs**2, s.tyre_load**2, s.tyre_ratio**2,
+                s.road_velocity**2)
+        peaks = (jnp.abs(s.accel), jnp.abs(s.zs), jnp.abs(s.deflection), jnp.abs(s.tyre_load),
+                 jnp.abs(s.force), jnp.abs(s.voltage), s.f, s.h1, -s.sqrt_arg, -s.f, -s.h1)
+        counts = (s.tyre_lift, s.saturated, s.outside_ts, s.outside_cert)
         return Accumulator(
-            sums=acc.sums + sums, peaks=jnp.maximum(acc.peaks, peaks), counts=acc.counts + counts,
+            sums=tuple(a + b for a, b in zip(acc.sums, sums)),
+            peaks=tuple(jnp.maximum(a, b) for a, b in zip(acc.peaks, peaks)),
+            counts=tuple(a + b.astype(a.dtype) for a, b in zip(acc.counts, counts)),
             wk_state=wk_state, all_finite=acc.all_finite & finite,
         )
 
