@@ -14,9 +14,9 @@ Why these settings:
 * On a CPU, one XLA device that uses every core ran this small-matrix loop about 4× slower
   than one host device per core with the batch sharded over them; the device count can only
   be chosen before JAX starts its backend.
-* Also before the backend starts, XLA is asked for 512-bit vector code on the CPU
-  (``--xla_cpu_prefer_vector_width``; a width the user put in ``XLA_FLAGS`` stays): a few
-  per cent faster simulation, the same bits (measurements at :data:`_VECTOR_FLAG`).
+* Also before the backend starts, XLA is asked for 512-bit vector code on the CPU and for
+  copy insertion by region analysis (:data:`_TUNING`; a value the user put in ``XLA_FLAGS``
+  stays): faster simulation, the same bits (measurements there).
 
 And one cache: compiled XLA programs are kept on disk (JAX's persistent compilation cache,
 by default in ``$XDG_CACHE_HOME/jaxsusp/xla``, ``JAXSUSP_COMPILATION_CACHE`` elsewhere or
@@ -37,13 +37,19 @@ import warnings
 from .errors import ConfigurationError
 
 _FLAG = "--xla_force_host_platform_device_count"
-#: XLA CPU code for 512-bit vectors where the CPU has them (a preference: narrower CPUs keep
-#: theirs).  Measured on this AVX-512 machine, 5 s road, paper24 ± 5 %, two pairs each: 4096
+#: XLA's tuning flags.  ``--xla_cpu_prefer_vector_width``: code for 512-bit vectors where the
+#: CPU has them (a preference: narrower CPUs keep theirs).  Measured on this AVX-512 machine, 5 s road, paper24 ± 5 %, two pairs each: 4096
 #: gain sets 3999 and 3856 against 3860 and 3730 design-sims/s, 256 sets 1894 and 2156
 #: against 1780 and 1872; the metrics bit for bit the same (300 sets on iso-C:4@8); the
 #: batched LMI design within the noise (47.6 and 46.4 against 42.9 and 50.2 a second).
-_VECTOR_FLAG = "--xla_cpu_prefer_vector_width"
-_VECTOR_WIDTH = 512
+#: ``--xla_cpu_copy_insertion_use_region_analysis``: XLA then proves more of a loop's copies
+#: of its carried values needless (the RK4 stage loop: 3 copies a pass instead of 9).
+#: Measured, 4096 sets as above, best of 3, two pairs: 3201 and 3279 against 3057 and 3061
+#: design-sims/s in float64, 6222 and 6228 against 5774 and 5912 in float32, the metrics bit
+#: for bit the same; a search generation (24 sets on ``train``) 0.275 and 0.277 against 0.269
+#: and 0.267 s, and 64 batched LMI designs 107.0 and 111.7 against 110.2 and 107.0 a second:
+#: within the noise.
+_TUNING = {"--xla_cpu_prefer_vector_width": "512", "--xla_cpu_copy_insertion_use_region_analysis": "true"}
 #: Values of ``JAXSUSP_COMPILATION_CACHE`` (or of ``compilation_cache``) that turn the cache off.
 _OFF = ("", "0", "off", "none", "false", "no")
 #: Programs that compile faster than this [s] are not written.  JAX's default is 1 s; 0 keeps
@@ -94,8 +100,9 @@ def configure(x64: bool = True, host_devices: int | None = None,
     if not _backend_started():
         if _FLAG not in flags:
             flags = f"{flags} {_FLAG}={n}".strip()
-        if _VECTOR_FLAG not in flags:  # a user's own choice stays
-            flags = f"{flags} {_VECTOR_FLAG}={_VECTOR_WIDTH}"
+        for flag, value in _TUNING.items():
+            if flag not in flags:  # a user's own choice stays
+                flags = f"{flags} {flag}={value}"
         os.environ["XLA_FLAGS"] = flags
     elif host_devices is not None:
         import jax

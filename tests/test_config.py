@@ -81,15 +81,18 @@ def test_the_default_cache_follows_xdg_cache_home(monkeypatch, tmp_path):
     assert default_cache_dir().startswith(os.path.expanduser("~"))
 
 
-@pytest.mark.parametrize("given, want", [("", "--xla_cpu_prefer_vector_width=512"),
-                                         ("--xla_cpu_prefer_vector_width=256",
-                                          "--xla_cpu_prefer_vector_width=256")])
-def test_the_vector_width_flag_is_added_unless_the_user_set_one(given, want):
-    """configure() asks XLA for 512-bit CPU code, and keeps a width the user gave."""
+@pytest.mark.parametrize("given, want", [("", ["--xla_cpu_prefer_vector_width=512",
+                                               "--xla_cpu_copy_insertion_use_region_analysis=true"]),
+                                         ("--xla_cpu_prefer_vector_width=256 --xla_cpu_copy_insertion_use_region_analysis=false",
+                                          ["--xla_cpu_prefer_vector_width=256",
+                                           "--xla_cpu_copy_insertion_use_region_analysis=false"])])
+def test_the_tuning_flags_are_added_unless_the_user_set_them(given, want):
+    """configure() asks XLA for 512-bit CPU code and region-analysis copy insertion, and keeps
+    the values the user gave."""
     env = {**os.environ, "XLA_FLAGS": given, "JAXSUSP_COMPILATION_CACHE": "off"}
     out = subprocess.run([sys.executable, "-c", "import jaxsusp as js; print(js.configure()['xla_flags'])"],
                          capture_output=True, text=True, env=env, cwd=_ROOT, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     flags = out.stdout.split()
-    assert [f for f in flags if f.startswith("--xla_cpu_prefer_vector_width")] == [want]
+    assert [f for f in flags if f.startswith(("--xla_cpu_prefer_vector_width", "--xla_cpu_copy_insertion"))] == want
     assert any(f.startswith("--xla_force_host_platform_device_count=") for f in flags)
