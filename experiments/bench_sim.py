@@ -3,7 +3,8 @@
 5 s of road (25), float64 unless ``--dtype float32``.  Gain sets: paper24 scaled by a factor
 in [0.9, 1.1] with 0.2 % element-wise noise (seeded); paper24 sits close to its stability margin, and ±2 %
 element-wise noise makes about 40 % of such sets unstable, which the simulator flags without
-integrating, which would flatter the throughput.  Each row reports the batch's solver
+integrating, which would flatter the throughput.  Each size is timed ``--repeats`` times after a
+compiling run (best kept: default 3).  Each row reports the batch's solver
 histogram (members per RK4 substep count / stiff path).  A second table prices each path
 per member against the ordinary (paper24-like) one: paper26-like sets (RK4 at 12
 substeps), paper27-like ones (24 RK4 substeps: the ROS2 path) and stiff sets (spool gain
@@ -96,6 +97,8 @@ def main(argv=None) -> int:
     ap.add_argument("--road", default="paper", help="road spec (default: paper, road (25))")
     ap.add_argument("--dtype", choices=("float64", "float32"), default="float64",
                     help="precision of the batched RK4 members (default float64)")
+    ap.add_argument("--repeats", type=int, help="timed runs per size after the compiling one, best "
+                    "kept (default 3, quick 1): this machine is shared and noisy")
     ap.add_argument("--out", default="results/bench_sim.json")
     args = ap.parse_args(argv)
     sizes = args.sizes or ([1, 256] if args.quick else [1, 256, 4096])
@@ -103,6 +106,7 @@ def main(argv=None) -> int:
     spec = parse_road_spec(args.road)
     p, road = js.plant_params(), spec.build()
     n_ref = args.n_ref or (1 if args.quick else 4)
+    repeats = args.repeats or (1 if args.quick else 3)
     Kref = gain_sets(max(n_ref, 1))[:n_ref]
 
     t0 = time.perf_counter()
@@ -113,7 +117,7 @@ def main(argv=None) -> int:
     for n in sizes:
         K, k = gain_sets(n), min(n, n_ref)
         K[:k] = Kref[:k]  # the first members are the ones the reference integrated
-        secs, m = timed(lambda: js.simulate_batch(p, K, road, duration, dtype=args.dtype))
+        secs, m = timed(lambda: js.simulate_batch(p, K, road, duration, dtype=args.dtype), repeats)
         err = float(np.max(np.abs(m.rms_accel[:k] / np.asarray(refs[:k]) - 1)))
         rows.append({"n": n, "seconds": secs, "designs_per_second": n / secs,
                      "valid": int(np.sum(m.valid)), "max_rel_error_vs_scipy": err,
@@ -133,7 +137,7 @@ def main(argv=None) -> int:
         "device": str(jax.devices()[0].platform), "n_devices": jax.local_device_count(),
         "machine": platform.processor() or platform.machine(), "duration_s": duration,
         "road": spec.label,
-        "dtype": args.dtype, "rows": rows,
+        "dtype": args.dtype, "repeats": repeats, "rows": rows,
         "scipy_seconds_per_design": scipy_per_design,
         "diffrax_tsit5": {"n": n_dfx, "designs_per_second": n_dfx / dsecs, "max_rel_error_vs_scipy": derr},
         "designs_per_second": best["designs_per_second"],
