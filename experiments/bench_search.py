@@ -9,7 +9,7 @@ solver histogram (members per RK4 substep count / stiff path, over the horizon's
 recorded.  Prints the device and a summary, writes results/bench_search.json; ``--json``
 prints one JSON line; ``--quick``: 8 designs × 2 generations.
 
-    .venv/bin/python experiments/bench_search.py [--quick] [--json] [--population 16] [--generations 4] [--synth backend=jax]
+    .venv/bin/python experiments/bench_search.py [--quick] [--json] [--population 16] [--generations 4] [--synth backend=cvxpy]
 """
 
 from __future__ import annotations
@@ -89,12 +89,13 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--scenarios", default="train", help="scenario set (preset or file)")
     ap.add_argument("--synth", action="append", default=[], metavar="NAME=VALUE",
-                    help="synthesis option, e.g. backend=jax (repeatable)")
+                    help="synthesis option, e.g. backend=cvxpy (repeatable; default: a new search's)")
     ap.add_argument("--out", default="results/bench_search.json")
     args = ap.parse_args()
     args.population = args.population or (8 if args.quick else 16)
     args.generations = args.generations or (2 if args.quick else 4)
-    synth = ev.check_synth_options(dict(o.split("=", 1) for o in args.synth))
+    # a new search's options (its default LMI backend included), as `jaxsusp search` has them
+    synth = ev.new_run_options(ev.check_synth_options(dict(o.split("=", 1) for o in args.synth)))
     cfg = SearchConfig(generations=args.generations, population=args.population, seed=0,
                        scenarios=args.scenarios, synth_options=synth)
     sim_time, gen_times, sims, final = [0.0], [], [], []  # final: the last generation's designs

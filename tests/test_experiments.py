@@ -110,6 +110,9 @@ def test_bench_search_small(tmp_path):
     assert line["evaluations"] == 4 and line["workers"] == 1 and 0 <= line["ok"] <= 4
     assert line["evaluations_per_second"] == pytest.approx(4 / line["seconds"], rel=0.01)
     assert 0 <= line["simulation_s"] <= line["seconds"]
+    from search.evaluate import DEFAULT_BACKEND  # the benchmark runs what `jaxsusp search` runs
+
+    assert line["config"]["synth"]["backend"] == DEFAULT_BACKEND
 
 
 @pytest.mark.slow
