@@ -38,10 +38,11 @@ from .errors import ConfigurationError
 
 _FLAG = "--xla_force_host_platform_device_count"
 #: XLA's tuning flags.  ``--xla_cpu_prefer_vector_width``: code for 512-bit vectors where the
-#: CPU has them (a preference: narrower CPUs keep theirs).  Measured on this AVX-512 machine, 5 s road, paper24 ± 5 %, two pairs each: 4096
-#: gain sets 3999 and 3856 against 3860 and 3730 design-sims/s, 256 sets 1894 and 2156
-#: against 1780 and 1872; the metrics bit for bit the same (300 sets on iso-C:4@8); the
-#: batched LMI design within the noise (47.6 and 46.4 against 42.9 and 50.2 a second).
+#: CPU has them (a preference: narrower CPUs keep theirs).  Measured on this AVX-512 machine,
+#: 5 s road, paper24 ± 5 %, two pairs each: 4096 gain sets 3999 and 3856 against 3860 and
+#: 3730 design-sims/s, 256 sets 1894 and 2156 against 1780 and 1872; the metrics bit for bit
+#: the same (300 sets on iso-C:4@8); the batched LMI design within the noise (47.6 and 46.4
+#: against 42.9 and 50.2 a second).
 #: ``--xla_cpu_copy_insertion_use_region_analysis``: XLA then proves more of a loop's copies
 #: of its carried values needless (the RK4 stage loop: 3 copies a pass instead of 9).
 #: Measured, 4096 sets as above, best of 3, two pairs: 3201 and 3279 against 3057 and 3061
@@ -49,7 +50,8 @@ _FLAG = "--xla_force_host_platform_device_count"
 #: for bit the same; a search generation (24 sets on ``train``) 0.275 and 0.277 against 0.269
 #: and 0.267 s, and 64 batched LMI designs 107.0 and 111.7 against 110.2 and 107.0 a second:
 #: within the noise.
-_TUNING = {"--xla_cpu_prefer_vector_width": "512", "--xla_cpu_copy_insertion_use_region_analysis": "true"}
+_TUNING = {"--xla_cpu_prefer_vector_width": "512",
+           "--xla_cpu_copy_insertion_use_region_analysis": "true"}
 #: Values of ``JAXSUSP_COMPILATION_CACHE`` (or of ``compilation_cache``) that turn the cache off.
 _OFF = ("", "0", "off", "none", "false", "no")
 #: Programs that compile faster than this [s] are not written.  JAX's default is 1 s; 0 keeps

@@ -83,7 +83,8 @@ def test_the_default_cache_follows_xdg_cache_home(monkeypatch, tmp_path):
 
 @pytest.mark.parametrize("given, want", [("", ["--xla_cpu_prefer_vector_width=512",
                                                "--xla_cpu_copy_insertion_use_region_analysis=true"]),
-                                         ("--xla_cpu_prefer_vector_width=256 --xla_cpu_copy_insertion_use_region_analysis=false",
+                                         ("--xla_cpu_prefer_vector_width=256 "
+                                          "--xla_cpu_copy_insertion_use_region_analysis=false",
                                           ["--xla_cpu_prefer_vector_width=256",
                                            "--xla_cpu_copy_insertion_use_region_analysis=false"])])
 def test_the_tuning_flags_are_added_unless_the_user_set_them(given, want):
