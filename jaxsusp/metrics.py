@@ -82,9 +82,9 @@ class Accumulator(NamedTuple):
     carry, and XLA on a CPU folded each sample into it with a kernel that interleaves k
     columns into rows (the peaks' was the costliest kernel of a sample interval in a
     ``jax.profiler`` trace).  As scalars each is a contiguous (N,) array and a kernel of its
-    own: 4096 paper24-like sets on road (25), best of 3, two rounds, 3109–3118 against
-    2766–2819 design-sims/s in float64 and 5942–5951 against 4729–4833 in float32; a search
-    generation (24 sets on ``train``) 0.27 s either way.  (Packed was the faster form when
+    own: 4096 paper24-like sets on road (25), best of 3, four interleaved rounds, 2913–3019
+    against 2723–2790 design-sims/s in float64 and 4832–5755 (three of four above 5600)
+    against 4417–4696 in float32; a search generation (24 sets on ``train``) 0.27 s either way.  (Packed was the faster form when
     the RK4 stages were a matrix product: 23 separate scalars then cost as much as 4
     vector-field evaluations per sample, at N = 1024.)  The W_k filter's state stays an
     array (as scalars: no faster).  NaN propagates through sums and maxima.
