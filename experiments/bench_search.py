@@ -169,7 +169,7 @@ def main() -> None:
         return
     c = out["last_generation_member_costs"]
     print(f"device: {out['device']} x{out['n_devices']} ({out['machine']}), {out['workers']} solve workers, "
-          f"scenarios {args.scenarios}, synthesis {synth or 'default'}")
+          f"scenarios {args.scenarios}, synthesis {synth}")
     print(f"{n} evaluations in {out['seconds']} s: {out['evaluations_per_second']} evaluations/s, "
           f"{out['evaluations_per_second_after_first_generation']}/s after the first generation "
           f"({out['first_generation_s']} s, the pool's start {out['pool_start_s']} s)")
