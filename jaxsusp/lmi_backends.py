@@ -128,3 +128,13 @@ def _jax_backend() -> Backend:
 
 
 BACKENDS: dict[str, Callable[[], Backend]] = {"cvxpy": CvxpyBackend, "jax": _jax_backend}
+
+
+def batch_rows(backend: str) -> int:
+    """Points ``backend`` solves side by side in one batch (its batches are padded to
+    multiples of this): the JAX barrier method's chunk; 1 for cvxpy, which solves one at a time."""
+    if backend == "jax":
+        from .lmi_ipm import CHUNK
+
+        return CHUNK
+    return 1

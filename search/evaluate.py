@@ -8,7 +8,9 @@ A *synthesis function* has the signature ``synth(eps, rho, **options) -> dict`` 
 one is :data:`synthesize`, the single adapter to :mod:`jaxsusp.synthesis`; tests inject fakes.
 A synthesis object may also offer ``many(points, **options) -> list[dict]`` over points
 ``(N, 3)`` = (ε, ρ_p, δ): :func:`evaluate_points` then hands each worker one chunk of the
-generation (or grid) instead of one point, so that a batched LMI backend sees the whole chunk.
+generation (or grid) instead of one point, so that a batched LMI backend sees the whole chunk;
+with ``granule(options) -> int`` (the points the backend solves as one batch) each chunk is
+made of whole batches (:func:`task_indices`).
 
 Every point becomes one *record*, a flat dict (one row of designs.csv), whose ``status`` is
 
@@ -169,6 +171,12 @@ class Synthesize:
 
         return _solved(synthesis.design(float(eps), float(rho), **options))
 
+    def granule(self, options: dict) -> int:
+        """Points the chosen LMI backend solves as one batch (see :func:`task_indices`)."""
+        from jaxsusp.lmi_backends import batch_rows
+
+        return batch_rows(str(options.get("backend", "cvxpy")))
+
     def many(self, points, **options) -> list[dict]:
         from jaxsusp import synthesis
 
@@ -309,6 +317,22 @@ def _point_tasks(synth, points: np.ndarray, opts: dict) -> list[tuple]:
     return [(synth, e, r, {**opts, **({} if math.isnan(d) else {"delta": d})}) for e, r, d in points]
 
 
+def task_indices(n: int, workers: int, granule: int = 1) -> list[np.ndarray]:
+    """The points of each worker's task: blocks of ``granule`` consecutive points dealt out in
+    turn to at most ``workers`` tasks, so that a backend that solves ``granule`` points as one
+    padded batch gets whole batches (at most one partial).  With fewer blocks than workers,
+    an even split.  Why: 24 points on 2 workers as 12 + 12 made each worker solve a batch of 8
+    and one of 4 padded to 8 (32 rows for 24 points); as 16 + 8 they are 24 rows.  Measured,
+    the demo's search (seed 0, 15 generations, both ways twice, interleaved): solving took
+    4.97–5.16 s against 5.24–5.63 s, the records the same but for solve_time."""
+    granule = max(1, int(granule))
+    blocks = [np.arange(k, min(k + granule, n)) for k in range(0, n, granule)]
+    workers = max(1, min(int(workers), n))
+    if len(blocks) < workers:
+        return [c for c in np.array_split(np.arange(n), workers) if len(c)]
+    return [np.concatenate(blocks[j::workers]) for j in range(workers)]
+
+
 def _solve_in_chunks(points: np.ndarray, pool: SolvePool, synth, opts: dict, on_solved=None) -> list:
     """One task per worker, each a chunk of the points (δ per point: its column, else the
     options', else the synthesis default).  A chunk that fails (an exception, a timeout, a
@@ -316,8 +340,8 @@ def _solve_in_chunks(points: np.ndarray, pool: SolvePool, synth, opts: dict, on_
     pts = points.copy()
     pts[np.isnan(pts[:, 2]), 2] = float(opts.get("delta", math.nan))
     opts = {k: v for k, v in opts.items() if k != "delta"}
-    n = max(1, min(len(pts), int(getattr(pool, "capacity", 1) or 1)))
-    chunks = [c for c in np.array_split(np.arange(len(pts)), n) if len(c)]
+    granule = synth.granule(opts) if callable(getattr(synth, "granule", None)) else 1
+    chunks = task_indices(len(pts), int(getattr(pool, "capacity", 1) or 1), granule)
 
     solved: list = [None] * len(pts)
     results = pool.map(solve_chunk_task, [(synth, pts[c], opts) for c in chunks])

@@ -56,6 +56,23 @@ def nasty_synth(eps, rho, **options):
     return _ok(eps, rho, 0.8 + 0.4 * eps)
 
 
+class BatchedFake:
+    """A synthesis with ``many`` (a batched backend): each design's γ is the size of the task
+    it came in; a task holding a point with ε = 0.47 raises, and alone (``__call__``)
+    every point solves with γ = 11.6 + ε."""
+
+    def granule(self, options):
+        return 8
+
+    def __call__(self, eps, rho, **options):
+        return fake_synth(eps, rho, **options)
+
+    def many(self, points, **options):
+        if any(abs(e - 0.47) < 1e-12 for e, _, _ in points):
+            raise RuntimeError("fake batch failure")
+        return [fake_synth(e, r, delta=d) | {"gamma": float(len(points))} for e, r, d in points]
+
+
 def _key(records):
     return [(r["gen"], r["index"], r["eps"], r["rho"], r["delta"], r["status"], r["rank"],
              None if math.isnan(r["wk_rms_accel"]) else round(r["wk_rms_accel"], 12)) for r in records]
@@ -128,6 +145,42 @@ def test_crash_hang_error_and_nan_stay_in_their_rows(pool):
     alone = evaluate_points(pts[[0, 5]], pool, SETUP, nasty_synth)
     assert [recs[0]["wk_rms_accel"], recs[5]["wk_rms_accel"]] == pytest.approx(
         [a["wk_rms_accel"] for a in alone], rel=1e-12)
+
+
+@pytest.mark.parametrize("n, workers, granule, sizes", [
+    (24, 2, 8, [16, 8]), (12, 2, 8, [8, 4]), (5, 2, 8, [3, 2]), (1600, 2, 8, [800, 800]),
+    (24, 2, 1, [12, 12]), (3, 4, 8, [1, 1, 1]), (0, 2, 8, [])])
+def test_tasks_hold_whole_batches_of_the_backend(n, workers, granule, sizes):
+    from search.evaluate import task_indices
+
+    tasks = task_indices(n, workers, granule)
+    assert [len(t) for t in tasks] == sizes
+    assert sorted(np.concatenate(tasks).tolist() if tasks else []) == list(range(n))  # each point once
+    if n >= workers * granule:  # every task is whole blocks [8k, 8k + 8), one partial at most
+        blocks = {int(i) // granule for t in tasks for i in t}
+        assert sum(len(t) % granule != 0 for t in tasks) <= 1
+        assert all({int(i) // granule for i in t} <= blocks for t in tasks)
+        assert all(set(np.asarray(t) // granule).isdisjoint(set(np.asarray(u) // granule))
+                   for t in tasks for u in tasks if t is not u)
+
+
+def test_batched_solves_come_back_in_order_and_a_failing_batch_point_by_point(pool):
+    """Through the pool, 24 points go out as two tasks of 16 and 8 (whole batches of the
+    backend's 8) and come back in point order; a task that raises is solved again point by
+    point, so only its own points lose the batch (none of them fails alone)."""
+    eps = np.linspace(0.1, 0.9, 24)
+    pts = np.column_stack([eps, np.full(24, 1e-5), np.full(24, 0.1)])
+    recs = evaluate_points(pts, pool, SETUP, BatchedFake())
+    assert [r["eps"] for r in recs] == pytest.approx(eps.tolist(), rel=0)
+    assert all(r["status"] == "ok" for r in recs)
+    assert sorted(r["gamma"] for r in recs) == [8.0] * 8 + [16.0] * 16
+    assert [recs[i]["gamma"] for i in range(0, 24, 8)] == [16.0, 8.0, 16.0]  # blocks dealt in turn
+    eps[10] = 0.47  # in the second block: the task of blocks 0 and 2 is unaffected
+    pts[:, 0] = eps
+    recs = evaluate_points(pts, pool, SETUP, BatchedFake())
+    assert all(r["status"] == "ok" for r in recs)
+    assert [r["gamma"] for r in recs[8:16]] == pytest.approx((11.6 + eps[8:16]).tolist(), rel=1e-12)
+    assert [r["gamma"] for r in recs[:8] + recs[16:]] == [16.0] * 16
 
 
 def test_dask_gives_the_local_ranking(uninterrupted):
