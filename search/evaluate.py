@@ -323,7 +323,7 @@ def task_indices(n: int, workers: int, granule: int = 1) -> list[np.ndarray]:
     padded batch gets whole batches (at most one partial).  With fewer blocks than workers,
     an even split.  Why: 24 points on 2 workers as 12 + 12 made each worker solve a batch of 8
     and one of 4 padded to 8 (32 rows for 24 points); as 16 + 8 they are 24 rows.  Measured,
-    the demo's search (seed 0, 15 generations, both ways twice, interleaved): solving took
+    the demo's search (seed 0, 15 generations, both ways four times, interleaved): solving took
     4.97–5.16 s against 5.24–5.63 s, the records the same but for solve_time."""
     granule = max(1, int(granule))
     blocks = [np.arange(k, min(k + granule, n)) for k in range(0, n, granule)]
