@@ -21,10 +21,15 @@ x ≥ 0 per entry.  Symmetric variables use the basis E_ii, E_ij + E_ji (i < j).
 
 from __future__ import annotations
 
+import hashlib
+import io
 from dataclasses import dataclass
+from pathlib import Path
 
 import cvxpy as cp
 import numpy as np
+
+from .io import write_atomic
 
 #: The bilinear model must reproduce cvxpy's values to this relative accuracy (a few hundred
 #: rounding errors of the entries; a genuine non-bilinearity is off by O(1)).
@@ -146,82 +151,145 @@ def _objective(problem: cp.Problem):
     return sign, (lambda: sign * float(np.asarray(e.value).reshape(()))), None
 
 
-def extract(problem: cp.Problem, seed: int = 0) -> AffineSDP:
-    """The bilinear tensors of ``problem`` (restores nothing: values are left set)."""
-    variables, params = problem.variables(), problem.parameters()
-    for v in variables:
-        bad = {k for k, a in v.attributes.items() if a and k not in _OK_ATTRIBUTES}
-        if bad or not v.is_real():
-            raise Unsupported(f"variable {v.name()} with {sorted(bad) or 'complex'}")
-    for par in params:
-        if not par.is_real():
-            raise Unsupported(f"complex parameter {par.name()}")
-    bases = [_basis(v) for v in variables]
-    offsets = np.cumsum([0] + [len(b) for b in bases])
-    n = int(offsets[-1])
-    sizes = tuple(int(p.size) for p in params)
-    P = int(sum(sizes))
-    blocks = _blocks(problem)
-    sign, lin, logdet = _objective(problem)
+def extract(problem: cp.Problem, seed: int = 0, cache: Path | None = None) -> AffineSDP:
+    """The bilinear tensors of ``problem`` (restores nothing: values are left set).
 
-    def set_x(x):
-        for v, b, o in zip(variables, bases, offsets):
+    ``cache``: a folder where extractions are kept (:func:`jaxsusp.programs.cache_dir`).  The
+    tensors take (P+1)·(n+1) evaluations of cvxpy's expressions (0.45 s for each of the two
+    design stages, in every process that solves: a search's workers included); a stored set
+    is found by the problem's structure and its values at one fixed generic point, and used
+    only after the same check at a random point that a new extraction passes.
+    """
+    m = _Model(problem)
+    path = None if cache is None else Path(cache) / f"lmi-{m.digest()}.npz"
+    if path is not None and path.is_file():
+        try:
+            with np.load(path) as f:
+                E = [f[f"E{k}"] for k in range(len(m.blocks))]
+                c, G = f["c"], (f["G"] if "G" in f else None)
+            return m.assemble(E, c, G, seed)
+        except (OSError, ValueError, KeyError, Unsupported):  # damaged or foreign: extract again
+            pass
+    E, c, G = m.tensors()
+    sdp = m.assemble(E, c, G, seed)
+    if path is not None:
+        buf = io.BytesIO()
+        np.savez(buf, c=c, **({} if G is None else {"G": G}), **{f"E{k}": T for k, T in enumerate(E)})
+        try:
+            write_atomic(path, buf.getvalue())
+        except OSError:  # the cache only saves time
+            pass
+    return sdp
+
+
+class _Model:
+    """One problem's coordinates, blocks and objective, set and evaluated through cvxpy."""
+
+    def __init__(self, problem: cp.Problem):
+        self.variables, self.params = problem.variables(), problem.parameters()
+        for v in self.variables:
+            bad = {k for k, a in v.attributes.items() if a and k not in _OK_ATTRIBUTES}
+            if bad or not v.is_real():
+                raise Unsupported(f"variable {v.name()} with {sorted(bad) or 'complex'}")
+        for par in self.params:
+            if not par.is_real():
+                raise Unsupported(f"complex parameter {par.name()}")
+        self.bases = [_basis(v) for v in self.variables]
+        self.offsets = np.cumsum([0] + [len(b) for b in self.bases])
+        self.n = int(self.offsets[-1])
+        self.sizes = tuple(int(p.size) for p in self.params)
+        self.P = int(sum(self.sizes))
+        self.blocks = _blocks(problem)
+        self.sign, self.lin, self.logdet = _objective(problem)
+
+    def set_x(self, x):
+        for v, b, o in zip(self.variables, self.bases, self.offsets):
             v.value = np.tensordot(x[o:o + len(b)], b, 1)
 
-    def set_p(p):
+    def set_p(self, p):
         k = 0
-        for par, s in zip(params, sizes):
+        for par, s in zip(self.params, self.sizes):
             par.value = np.reshape(p[k:k + s], par.shape)
             k += s
 
-    def evaluate():
-        mats = [f() for _, f in blocks]
-        return mats, (lin() if lin else 0.0), (logdet[1]() if logdet else None)
+    def evaluate(self):
+        mats = [f() for _, f in self.blocks]
+        return mats, (self.lin() if self.lin else 0.0), (self.logdet[1]() if self.logdet else None)
 
-    E = [np.zeros((P + 1, n + 1, s, s)) for s, _ in blocks]
-    c = np.zeros((P + 1, n + 1))
-    G = None if logdet is None else np.zeros((P + 1, n + 1, logdet[0], logdet[0]))
-    for j in range(P + 1):  # p = 0, then each unit vector: p̂ = (1, e_j)
-        p = np.zeros(P)
-        if j:
-            p[j - 1] = 1.0
-        set_p(p)
-        for i in range(n + 1):
-            x = np.zeros(n)
-            if i:
-                x[i - 1] = 1.0
-            set_x(x)
-            mats, f, g = evaluate()
-            for Ek, M in zip(E, mats):
-                Ek[j, i] = M
-            c[j, i] = f
-            if G is not None:
-                G[j, i] = g
-    for T in E + [c] + ([] if G is None else [G]):  # constant parts out of the others
-        T[:, 1:] -= T[:, :1]
-        T[1:] -= T[:1]
+    def generic_point(self, seed: int):
+        """A generic (p, x): p in [0.5, 2], x of either sign (nonnegative variables: ≥ 0.5)."""
+        rng = np.random.default_rng(seed)
+        signs = np.concatenate([np.full(len(b), 1.0) if v.attributes.get("nonneg")
+                                else rng.choice([-1.0, 1.0], len(b)) for v, b in zip(self.variables, self.bases)])
+        return rng.uniform(0.5, 2.0, self.P), signs * rng.uniform(0.5, 2.0, self.n)
 
-    rng = np.random.default_rng(seed)  # the model must hold at a generic point
-    signs = np.concatenate([np.full(len(b), 1.0) if v.attributes.get("nonneg")
-                            else rng.choice([-1.0, 1.0], len(b)) for v, b in zip(variables, bases)])
-    p, x = rng.uniform(0.5, 2.0, P), signs * rng.uniform(0.5, 2.0, n)
-    set_p(p)
-    set_x(x)
-    mats, f, g = evaluate()
-    ph, xh = np.concatenate([[1.0], p]), np.concatenate([[1.0], x])
-    model = [np.einsum("j,i,jiab->ab", ph, xh, T) for T in E]
-    checks = list(zip(mats, model)) + [(np.array(f), ph @ c @ xh)]
-    if G is not None:
-        checks.append((g, np.einsum("j,i,jiab->ab", ph, xh, G)))
-    for direct, mod in checks:
-        scale = 1.0 + np.max(np.abs(direct))
-        if not np.all(np.isfinite(direct)) or np.max(np.abs(direct - mod)) > BILINEAR_RTOL * scale:
-            raise Unsupported("the problem is not bilinear in (parameters, variables)")
-    groups: dict = {}
-    for (s, _), T in zip(blocks, E):
-        if np.max(np.abs(T - np.swapaxes(T, -1, -2))) > 0:
-            T = 0.5 * (T + np.swapaxes(T, -1, -2))
-        groups.setdefault(s, []).append(T)
-    vars_ = {v: VarMap(int(o), b) for v, b, o in zip(variables, bases, offsets)}
-    return AffineSDP(n, {s: np.stack(Ts) for s, Ts in sorted(groups.items())}, c, G, sign,
-                     tuple(params), sizes, vars_)
+    def digest(self) -> str:
+        """The structure and the values at one fixed generic point, with this module's source."""
+        p, x = self.generic_point(20_260_101)
+        self.set_p(p)
+        self.set_x(x)
+        mats, f, g = self.evaluate()
+        h = hashlib.sha256(Path(__file__).read_bytes())
+        h.update(repr((self.n, self.sizes, self.sign, [s for s, _ in self.blocks],
+                       None if self.logdet is None else self.logdet[0])).encode())
+        for a in mats + [np.asarray(f, float)] + ([] if g is None else [g]):
+            h.update(np.ascontiguousarray(a, float).tobytes())
+        return h.hexdigest()[:40]
+
+    def tensors(self):
+        """E per block (P+1, n+1, s, s), c (P+1, n+1), G or None: coefficients of p̂ and x̂."""
+        n, P = self.n, self.P
+        E = [np.zeros((P + 1, n + 1, s, s)) for s, _ in self.blocks]
+        c = np.zeros((P + 1, n + 1))
+        G = None if self.logdet is None else np.zeros((P + 1, n + 1, self.logdet[0], self.logdet[0]))
+        for j in range(P + 1):  # p = 0, then each unit vector: p̂ = (1, e_j)
+            p = np.zeros(P)
+            if j:
+                p[j - 1] = 1.0
+            self.set_p(p)
+            for i in range(n + 1):
+                x = np.zeros(n)
+                if i:
+                    x[i - 1] = 1.0
+                self.set_x(x)
+                mats, f, g = self.evaluate()
+                for Ek, M in zip(E, mats):
+                    Ek[j, i] = M
+                c[j, i] = f
+                if G is not None:
+                    G[j, i] = g
+        for T in E + [c] + ([] if G is None else [G]):  # constant parts out of the others
+            T[:, 1:] -= T[:, :1]
+            T[1:] -= T[:1]
+        return E, c, G
+
+    def assemble(self, E, c, G, seed: int) -> AffineSDP:
+        """The :class:`AffineSDP` of tensors that reproduce cvxpy at a generic point, or
+        :class:`Unsupported`."""
+        shapes = [(self.P + 1, self.n + 1, s, s) for s, _ in self.blocks]
+        if [T.shape for T in E] != shapes or c.shape != (self.P + 1, self.n + 1):
+            raise Unsupported("tensors of another problem")
+        p, x = self.generic_point(seed)  # the model must hold at a generic point
+        self.set_p(p)
+        self.set_x(x)
+        mats, f, g = self.evaluate()
+        ph, xh = np.concatenate([[1.0], p]), np.concatenate([[1.0], x])
+        model = [np.einsum("j,i,jiab->ab", ph, xh, T) for T in E]
+        checks = list(zip(mats, model)) + [(np.array(f), ph @ c @ xh)]
+        if (G is None) != (g is None):
+            raise Unsupported("tensors of another problem")
+        if G is not None:
+            checks.append((g, np.einsum("j,i,jiab->ab", ph, xh, G)))
+        for direct, mod in checks:
+            scale = 1.0 + np.max(np.abs(direct))
+            if np.shape(direct) != np.shape(mod) or not np.all(np.isfinite(direct)) \
+                    or np.max(np.abs(direct - mod)) > BILINEAR_RTOL * scale:
+                raise Unsupported("the problem is not bilinear in (parameters, variables)")
+        groups: dict = {}
+        for (s, _), T in zip(self.blocks, E):
+            if np.max(np.abs(T - np.swapaxes(T, -1, -2))) > 0:
+                T = 0.5 * (T + np.swapaxes(T, -1, -2))
+            groups.setdefault(s, []).append(T)
+        vars_ = {v: VarMap(int(o), b) for v, b, o in zip(self.variables, self.bases, self.offsets)}
+        return AffineSDP(self.n, {s: np.stack(Ts) for s, Ts in sorted(groups.items())}, c, G, self.sign,
+                         tuple(self.params), self.sizes, vars_)

@@ -396,7 +396,7 @@ class JaxBackend:
         key = id(problem)
         if key not in self._compiled:
             try:
-                got: BatchedSDP | str = BatchedSDP(extract(problem), self.opts)
+                got: BatchedSDP | str = BatchedSDP(extract(problem, cache=programs.cache_dir()), self.opts)
             except Unsupported as e:
                 got = str(e)
             self._compiled[key] = (problem, got)

@@ -15,7 +15,8 @@ What the key cannot see is a module constant changed at run time (a test's monke
 ``JAXSUSP_PROGRAM_CACHE=off`` turns this cache off (the test suite does), as does turning off
 the compilation cache; ``JAXSUSP_PROGRAM_CACHE=DIR`` keeps the programs in DIR instead.
 Anything that fails here (no ``flatbuffers``, a program that does not export, an unreadable
-file) runs the function as it is: the cache only saves time.
+file) runs the function as it is: the cache only saves time.  The LMI engine keeps the
+tensors it reads off its formulations in the same folder (:func:`jaxsusp.lmi_affine.extract`).
 """
 
 from __future__ import annotations

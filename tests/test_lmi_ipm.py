@@ -62,6 +62,61 @@ def test_extraction_reproduces_cvxpy_at_random_points(engines):
             np.testing.assert_allclose(M, D, rtol=1e-10, atol=1e-10 * np.abs(D).max())
 
 
+def _same_tensors(a, b):
+    return (a.n == b.n and a.sizes == b.sizes and a.sign == b.sign and sorted(a.groups) == sorted(b.groups)
+            and all(np.array_equal(a.groups[s], b.groups[s]) for s in a.groups) and np.array_equal(a.c, b.c)
+            and ((a.G is None and b.G is None) or np.array_equal(a.G, b.G)))
+
+
+def test_a_kept_extraction_is_read_back_for_a_new_problem_and_checked(tmp_path, monkeypatch):
+    """With a cache folder the tensors are written once and read back for the same
+    formulation built again (no (P+1)(n+1) evaluations), bound to the new problem's
+    parameters and variables; another plant's problem gets its own file; a damaged file, or
+    another problem's tensors under this one's name, is extracted again."""
+    import jaxsusp.lmi_affine as la
+    from jaxsusp.params import plant_params
+
+    fresh = extract(LMIEngine().problem().problem)  # no cache: the reference
+    first = extract(LMIEngine().problem().problem, cache=tmp_path)
+    files = sorted(tmp_path.glob("lmi-*.npz"))
+    assert len(files) == 1 and _same_tensors(first, fresh)
+
+    def no_extraction(self):
+        raise AssertionError("extracted again")
+
+    f2 = LMIEngine().problem()
+    with monkeypatch.context() as m:
+        m.setattr(la._Model, "tensors", no_extraction)
+        again = extract(f2.problem, cache=tmp_path)
+    assert _same_tensors(again, fresh)
+    assert again.params == tuple(f2.problem.parameters()) and set(again.vars) == set(f2.problem.variables())
+    # read back, it still reproduces cvxpy away from the point it was checked at
+    rng = np.random.default_rng(11)
+    p, x = rng.uniform(0.5, 2.0, sum(again.sizes)), rng.uniform(0.5, 2.0, again.n)
+    for par, v in zip(again.params, np.split(p, np.cumsum(again.sizes)[:-1])):
+        par.value = v.reshape(par.shape)
+    for v in f2.problem.variables():
+        v.value = again.values(x, [v])[0]
+    ph, xh = np.concatenate([[1.0], p]), np.concatenate([[1.0], x])
+    psd = sorted((c.args[0].value for c in f2.problem.constraints if isinstance(c, cp.constraints.PSD)),
+                 key=lambda M: M.shape[0])
+    model = sorted((M for s, C in again.groups.items() if s > 1 for M in np.einsum("j,i,kjiab->kab", ph, xh, C)),
+                   key=lambda M: M.shape[0])
+    for D, M in zip(psd, model):
+        np.testing.assert_allclose(M, D, rtol=1e-10, atol=1e-10 * np.abs(D).max())
+
+    laden = extract(LMIEngine(plant_params({"ms": 370.0})).problem().problem, cache=tmp_path)
+    assert len(list(tmp_path.glob("lmi-*.npz"))) == 2 and not _same_tensors(laden, fresh)
+    other = next(f for f in tmp_path.glob("lmi-*.npz") if f != files[0])
+    files[0].write_bytes(other.read_bytes())  # another problem's tensors under this one's name
+    assert _same_tensors(extract(LMIEngine().problem().problem, cache=tmp_path), fresh)
+    files[0].write_bytes(b"not an npz")
+    assert _same_tensors(extract(LMIEngine().problem().problem, cache=tmp_path), fresh)
+    with monkeypatch.context() as m:  # ... and rewritten: read back again
+        m.setattr(la._Model, "tensors", no_extraction)
+        assert _same_tensors(extract(LMIEngine().problem().problem, cache=tmp_path), fresh)
+
+
 def test_extraction_refuses_an_equality():
     x = cp.Variable(2)
     prob = cp.Problem(cp.Minimize(cp.sum(x)), [x[0] == 1, x >= 0])
