@@ -76,7 +76,17 @@ def newton_step(H, gr):
 #: Step lengths tried along each Newton direction, besides the damped 1/(1 + λ).  The damped
 #: step alone stays feasible but needed 300 to 500 steps per solve; the best of these (by the
 #: exact change of t·f₀ + barrier, from Cholesky factors of I + αD) cuts that several-fold.
-ALPHAS = (1.0, 0.8, 0.6, 0.4, 0.25, 0.12, 0.05)
+#: Steps longer than Newton's (8, 2) are there for the drift along the directions in which
+#: the sets are unbounded: centring moved Q̃₀₀ from 1e4 to the box (1e7) by doubling it at
+#: each full step.  Newton steps summed over chunks of 8 (a chunk runs as long as its slowest
+#: member), 96 two-stage designs, stage 1 + stage 2: the search's GA range (ε ∈ [0.01, 0.99],
+#: log10 ρ_p ∈ [−8, 2]) 890 + 436 against 933 + 614 with (1, 0.8, 0.6, 0.4, 0.25, 0.12,
+#: 0.05); ε ∈ [0.05, 0.95], log10 ρ_p ∈ [−7, −3]: 877 + 405 against 898 + 474.  Best of 3,
+#: 3 interleaved rounds: 93.3, 103.7 and 94.3 designs/s against 88.6, 78.5 and 73.2 (GA
+#: range); 99.8, 105.2 and 109.1 against 95.1, 105.0 and 86.1.  (8, 2, 1, 0.5, 0.25, 0.12,
+#: 0.05) took more steps (GA range 631 + 327 on 64 designs, against 595 + 292), and adding
+#: 16 and 4 no fewer (613 + 281)
+ALPHAS = (8.0, 2.0, 1.0, 0.6, 0.4, 0.25, 0.12, 0.05)
 
 
 def phi_change(Ws, sup, d, alphas):
