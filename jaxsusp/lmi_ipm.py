@@ -91,6 +91,13 @@ class IPMOptions:
     #: on 32 points of the search's range, Newton steps (median/max): 0.01 → 108/124, 0.1 → 88/95,
     #: 1 → 79/92, 3 → 81/97, off → 82/95 (at 0.01 phase 1 began with λ ≈ 2e3 and steps of 1e-3)
     t0_gap: float = 1.0
+    #: phase 1 starts from this fraction of that t₀: it only has to reach s < 0, and from a
+    #: larger t₀ its first centring took 18–22 Newton steps.  Stage 1, 96 points, two seeds,
+    #: Newton steps summed over chunks of 8 (both phases): the GA's range 868 and 846 against
+    #: 950 and 880 at 1, the search range of bench_lmi 853 and 805 against 911 and 868; phase 1
+    #: median 26–27 against 31–32.  0.3: 895 and 880 (seed 2); 0.03 and 0.01 (64 points of the
+    #: GA's range): 574 and 592 against 555 at 0.1 and 595 at 1; 10 and 100: 664 and 723
+    t0_phase1: float = 0.1
     debug: bool = False  #: print every Newton step (development only)
 
 
@@ -164,6 +171,7 @@ def _barrier(Fa, sup, c, G, m, z0, opts: IPMOptions, R1, R2):
         # the box's optimum, and centring crept 0.02 a Newton step for 300 steps); there t₀ is
         # capped instead (t0_max_logdet)
         by_gap = jnp.maximum(t0, m / (opts.t0_gap * (1.0 + jnp.abs(fv))))
+        by_gap = jnp.where(two, by_gap, opts.t0_phase1 * by_gap)
         if G is None:
             return by_gap
         return jnp.where(two, jnp.minimum(t0, opts.t0_max_logdet), by_gap)
