@@ -297,11 +297,6 @@ CHUNK = 8
 MAX_FACTOR_BYTES = 120_000
 
 
-def _bucket(b: int) -> int:
-    """Batch sizes are padded to a power of two (≥ 8), so that few shapes are compiled."""
-    return max(8, 1 << (b - 1).bit_length())
-
-
 @dataclass(frozen=True)
 class Result:
     """A batch's raw outcome: x (B, n), status (B,) codes, Newton steps (B,), f₀ (B,)."""
@@ -334,7 +329,7 @@ class BatchedSDP:
         """Solve for every row of ``phat`` (B, P+1); rows may hold NaN (that row FAILS).
 
         ``start`` (B, n), NaN rows for none: strictly feasible points to skip phase 1 from.
-        In chunks of at most :data:`CHUNK` rows, each padded to a power of two, dealt out in
+        In chunks of :data:`CHUNK` rows (the last padded, so one shape compiles), dealt out in
         turn to the host's devices and run side by side (measured, 64 two-stage designs of the
         search's range in one process, 3 interleaved runs: 99–104 designs/s against 51–54 with
         the chunks one after the other on one device; XLA ran each chunk on one core).
@@ -354,9 +349,9 @@ class BatchedSDP:
                                                           for r in parts))))
 
     def _dispatch(self, phat: np.ndarray, start: np.ndarray, device):
-        """One chunk's solve started on ``device`` (padded to its bucket); returns (rows, outputs)."""
+        """One chunk's solve started on ``device`` (padded to CHUNK rows); returns (rows, outputs)."""
         B = phat.shape[0]
-        k = _bucket(B) - B
+        k = CHUNK - B
         groups, c, G = self._placed(device)
         with jax.enable_x64(True):
             rows = jax.device_put((np.concatenate([phat, np.repeat(phat[:1], k, 0)]),

@@ -262,7 +262,7 @@ def test_every_formulation_factors_a_chunk_below_the_hang_size():
     MAX_FACTOR_BYTES for every formulation the engine solves (each criterion, with and
     without the ellipsoid bound, and certify): larger stacks make jaxlib's LAPACK split them over a thread pool
     that running programs can hold, and the solve hangs (see lmi_ipm.CHUNK)."""
-    from jaxsusp.lmi_ipm import CHUNK, MAX_FACTOR_BYTES, _bucket
+    from jaxsusp.lmi_ipm import CHUNK, MAX_FACTOR_BYTES
     from jaxsusp.lmi_terms import ALPHAS
     from jaxsusp.synthesis import CRITERIA, CertifyProblem, DesignProblem
 
@@ -274,10 +274,10 @@ def test_every_formulation_factors_a_chunk_below_the_hang_size():
     sizes = [(key, ell, sdp.n + 1) for key, ell, sdp in sdps]
     assert len(sizes) == 2 * len(CRITERIA) + 3 and max(n for *_, n in sizes) > 36  # weighted: 41
     for key, ellipsoid, n in sizes:
-        assert _bucket(CHUNK) * n * n * 8 <= MAX_FACTOR_BYTES, (key, ellipsoid, n)
+        assert CHUNK * n * n * 8 <= MAX_FACTOR_BYTES, (key, ellipsoid, n)
     # ... and so do the line search's stacks: per block group, (ALPHAS + the damped step) × its
     # blocks, each s × s (blocks of size > 1 are groups of one; the 1 × 1 blocks one group)
     for key, ellipsoid, sdp in sdps:
         for s, C in sdp.groups.items():
             k = C.shape[0] if s == 1 else 1
-            assert _bucket(CHUNK) * (len(ALPHAS) + 1) * k * s * s * 8 <= MAX_FACTOR_BYTES, (key, s)
+            assert CHUNK * (len(ALPHAS) + 1) * k * s * s * 8 <= MAX_FACTOR_BYTES, (key, s)
