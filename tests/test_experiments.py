@@ -177,3 +177,62 @@ def test_demo_with_a_short_search(tmp_path):
     check_independently(own)
     assert own.gamma <= b["gamma"] * (1 + 1e-4)
     assert (tmp_path / "results" / "demo" / "time_histories.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def _script_module(name):
+    """An experiment script loaded as a module (its ``main`` not run)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name[:-3], ROOT / "experiments" / name)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_frontier_tyre_cap_picks_the_designs_the_envelope_turned_down(tmp_path):
+    """``run_designs``: the certified records that ride better than the best ``ok`` one,
+    evenly spaced in comfort; records without verified gains or without a W_k never count."""
+    ftc = _script_module("frontier_tyre_cap.py")
+    rows = [("ok", 0.50), ("ok", 0.61), ("invalid", 0.30), ("constrained", 0.35),
+            ("invalid", 0.40), ("infeasible", 0.20), ("invalid", "nan"), ("constrained", 0.45),
+            ("invalid", 0.48), ("invalid", 0.55)]
+    with open(tmp_path / "designs.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["eps", "rho", "delta", "status", "wk_rms_accel"])
+        for k, (status, wk) in enumerate(rows):
+            w.writerow([0.1 + 0.01 * k, 1e-3, 0.5, status, wk])
+    wk = lambda picked: [float(r["wk_rms_accel"]) for r in picked]  # noqa: E731
+    assert wk(ftc.run_designs(tmp_path, 3)) == [0.30, 0.40, 0.48]  # of 0.30 ... 0.48, spaced
+    assert wk(ftc.run_designs(tmp_path, 10)) == [0.30, 0.35, 0.40, 0.45, 0.48]
+    assert wk(ftc.run_designs(tmp_path, 1)) == [0.30]
+
+
+def test_frontier_tyre_cap_bounds_the_tyre_load_gain(monkeypatch):
+    """The experiment's second (19), with the tyre load over the static load as output, bounds
+    that channel: the frozen closed loops' swept H∞ norm from road velocity to k_t·x₂/((m_s +
+    m_u)·g) stays below γ_t at the least γ_t and at a cap of 1.5 × it (a sweep is a lower bound,
+    so a gain set above its bound would show), and both designs pass the engine's checks."""
+    from jaxsusp import synthesis
+    from jaxsusp.params import plant_params, static_tyre_load
+    from jaxsusp.verify import frozen_closed_loops, hinf_norm
+
+    ftc = _script_module("frontier_tyre_cap.py")
+    monkeypatch.setattr(synthesis, "CRITERIA", dict(synthesis.CRITERIA))  # register() adds two
+    refs: dict = {}
+    ftc.register(refs)
+    p = plant_params()
+    problem = synthesis.DesignProblem(p)
+    eps, rho, delta = 0.655, 0.197, 0.56
+    lo = problem.design(eps, rho, criterion="tyre_min", delta=delta)
+    assert lo.verified and lo.criterion == "tyre_min"
+    g_min = float(refs["g"].value)
+    refs["cap"].value = 1.5 * g_min
+    capped = problem.design(eps, rho, criterion="tyre_cap", delta=delta)
+    assert capped.verified and capped.criterion == "tyre_cap"
+    d = problem.engine.data
+    C = np.zeros((1, 6))
+    C[0, 1] = float(p.kt) / float(static_tyre_load(p))
+    for r, bound in ((lo, np.sqrt(g_min)), (capped, np.sqrt(1.5 * g_min))):
+        swept = hinf_norm(np.stack(frozen_closed_loops(d.A, d.B2, r.K, eps)), d.B1, C)
+        assert np.all(np.isfinite(swept)) and swept.max() <= bound * (1 + 1e-6), (swept, bound)
+        assert r.gamma <= (1 + delta) * r.gamma_star * (1 + 1e-6)  # stage 2's γ budget holds
