@@ -94,11 +94,32 @@ def phi_change(Ws, sup, d, alphas):
     out = jnp.zeros(alphas.shape)
     for W, i in zip(Ws, sup):
         D = jnp.einsum("i,kiab->kab", d[np.asarray(i)], W)
-        M = jnp.eye(D.shape[-1]) + alphas[:, None, None, None] * D[None]
-        L = chol(M)
-        ld = 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diagonal(L, axis1=-2, axis2=-1))), axis=(-2, -1))
-        out = out + jnp.where(jnp.all(is_pd(L), axis=-1), -ld, jnp.inf)
+        ld, pd = logdet_small(jnp.eye(D.shape[-1]) + alphas[:, None, None, None] * D[None])
+        out = out + jnp.where(jnp.all(pd, axis=-1), -ld.sum(axis=-1), jnp.inf)
     return out
+
+
+def logdet_small(M):
+    """(log det, PD) of each member of a stack (..., s, s) of small symmetric matrices, by a
+    Cholesky factorisation written out entry by entry (elementwise over the stack).
+
+    Why not :func:`chol`: the line search factors 8 × 9 matrices of up to 11 × 11 per block
+    and Newton step, and XLA runs LAPACK's potrf on each in turn.  Measured (stage 1's five
+    blocks, 9 step lengths, 8 members, one core): 12.2 and 11.9 µs a member against 23.6 and
+    22.4, the same values to 2e-15.  (The same for the factor and inverse that
+    :func:`logdet_terms` needs was no faster: 123–137 against 113–115 µs, its products cost.)
+    """
+    s = M.shape[-1]
+    L = [[None] * s for _ in range(s)]
+    ld, pd = 0.0, True
+    for j in range(s):
+        d = M[..., j, j] - sum(L[j][k] * L[j][k] for k in range(j))
+        pd = pd & (d > 0)  # NaN compares False: not PD
+        r = jnp.sqrt(jnp.where(d > 0, d, 1.0))
+        ld = ld + 2.0 * jnp.log(r)
+        for i in range(j + 1, s):
+            L[i][j] = (M[..., i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / r
+    return ld, pd
 
 
 def gershgorin(M):

@@ -258,26 +258,46 @@ def test_certify_paper24_matches_clarabel():
 
 
 def test_every_formulation_factors_a_chunk_below_the_hang_size():
-    """A chunk's Newton systems (CHUNK × (n+1)², float64) and line-search stacks stay below
-    MAX_FACTOR_BYTES for every formulation the engine solves (each criterion, with and
-    without the ellipsoid bound, and certify): larger stacks make jaxlib's LAPACK split them over a thread pool
-    that running programs can hold, and the solve hangs (see lmi_ipm.CHUNK)."""
+    """A chunk's Newton systems (CHUNK × (n+1)², float64) stay below MAX_FACTOR_BYTES for
+    every formulation the engine solves (each criterion, with and without the ellipsoid
+    bound, and certify): larger stacks make jaxlib's LAPACK split them over a thread pool
+    that running programs can hold, and the solve hangs (see lmi_ipm.CHUNK).  The line
+    search's stacks do not count: lmi_terms.logdet_small factors them without LAPACK."""
     from jaxsusp.lmi_ipm import CHUNK, MAX_FACTOR_BYTES
-    from jaxsusp.lmi_terms import ALPHAS
     from jaxsusp.synthesis import CRITERIA, CertifyProblem, DesignProblem
 
     E = DesignProblem(backend="cvxpy").engine
     forms = [E.problem("min_gamma", ellipsoid=ell) for ell in (False, True)]
     forms += [E.problem(c, b, gamma_cap=True, ellipsoid=ell) for c, b in CRITERIA.items() for ell in (False, True)]
     forms.append(CertifyProblem(backend="cvxpy").engine.problem("min_gamma"))
-    sdps = [(f.key, f.ellipsoid, extract(f.problem)) for f in forms]
-    sizes = [(key, ell, sdp.n + 1) for key, ell, sdp in sdps]
+    sizes = [(f.key, f.ellipsoid, extract(f.problem).n + 1) for f in forms]
     assert len(sizes) == 2 * len(CRITERIA) + 3 and max(n for *_, n in sizes) > 36  # weighted: 41
     for key, ellipsoid, n in sizes:
         assert CHUNK * n * n * 8 <= MAX_FACTOR_BYTES, (key, ellipsoid, n)
-    # ... and so do the line search's stacks: per block group, (ALPHAS + the damped step) × its
-    # blocks, each s × s (blocks of size > 1 are groups of one; the 1 × 1 blocks one group)
-    for key, ellipsoid, sdp in sdps:
-        for s, C in sdp.groups.items():
-            k = C.shape[0] if s == 1 else 1
-            assert CHUNK * (len(ALPHAS) + 1) * k * s * s * 8 <= MAX_FACTOR_BYTES, (key, s)
+
+
+def test_logdet_small_matches_numpy_on_pd_and_indefinite_stacks():
+    """The line search's entry-by-entry Cholesky: log det as numpy's slogdet on PD members,
+    PD False on indefinite, singular and non-finite ones, for every size the engine factors."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxsusp.lmi_terms import logdet_small
+
+    rng = np.random.default_rng(3)
+    for s in (1, 2, 4, 6, 7, 9, 11):
+        A = rng.standard_normal((40, s, s))
+        M = A @ np.swapaxes(A, 1, 2) + 1e-3 * np.eye(s)  # PD, some ill-conditioned
+        M[5] -= 1.01 * np.linalg.eigvalsh(M[5]).max() * np.eye(s)  # negative definite
+        if s > 1:
+            M[6] -= np.linalg.eigvalsh(M[6])[1] * np.eye(s)  # one eigenvalue < 0, one = 0
+        M[7] = 0.0  # singular
+        M[8, 0, 0] = np.nan
+        with jax.enable_x64(True):
+            ld, pd = jax.jit(logdet_small)(jnp.asarray(M))
+        ld, pd = np.asarray(ld), np.asarray(pd)
+        sign, ref = np.linalg.slogdet(np.where(np.isfinite(M), M, 0.0))
+        want = np.linalg.eigvalsh(np.where(np.isfinite(M), M, 0.0)).min(axis=1) > 0
+        want[8] = False
+        assert list(pd) == list(want), s
+        np.testing.assert_allclose(ld[pd], ref[pd], rtol=1e-11, atol=1e-11)
