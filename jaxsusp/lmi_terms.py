@@ -103,11 +103,13 @@ def logdet_small(M):
     """(log det, PD) of each member of a stack (..., s, s) of small symmetric matrices, by a
     Cholesky factorisation written out entry by entry (elementwise over the stack).
 
-    Why not :func:`chol`: the line search factors 8 × 9 matrices of up to 11 × 11 per block
-    and Newton step, and XLA runs LAPACK's potrf on each in turn.  Measured (stage 1's five
-    blocks, 9 step lengths, 8 members, one core): 12.2 and 11.9 µs a member against 23.6 and
-    22.4, the same values to 2e-15.  (The same for the factor and inverse that
-    :func:`logdet_terms` needs was no faster: 123–137 against 113–115 µs, its products cost.)
+    Why not :func:`chol`: at every Newton step the line search factors one matrix per step
+    length (9) and block (up to 11 × 11) of each member, and XLA ran LAPACK's potrf on each in
+    turn.  It compiles longer (docs/lmi.md: about 4.3 s more per process, once per code
+    version with the program cache).  Measured (stage 1's five blocks, 9 step lengths, 8
+    members, one core): 12.2 and 11.9 µs a member against 23.6 and 22.4, the same values to
+    2e-15.  (The same for the factor and inverse that :func:`logdet_terms` needs was no
+    faster: 123–137 against 113–115 µs, its products cost.)
     """
     s = M.shape[-1]
     L = [[None] * s for _ in range(s)]
