@@ -324,7 +324,7 @@ def test_modal_sweep_of_a_defective_loop():
 
 def _two_near_equal_resonances(trial: int = 1890, seed: int = 11):
     """A stable loop with two resonances of almost equal height, one of them a nearly defective
-    pair (κ(V) ~ 1e8, under MODAL_MAX_COND), mixed by a random similarity: the case where the
+    pair (κ(V) ~ 1e8, near MODAL_MAX_COND), mixed by a random similarity: the case where the
     modal values err at the true peak while agreeing with a direct solve at the lower one."""
     from jaxsusp.verify import hinf_norms_direct
 
@@ -346,13 +346,27 @@ def _two_near_equal_resonances(trial: int = 1890, seed: int = 11):
     return S @ A @ Si, S @ (B1 + B2), C @ Si
 
 
-def test_modal_sweep_rechecks_every_zoomed_peak():
+def test_modal_sweep_rechecks_every_zoomed_peak(monkeypatch):
     """Found in review: checked at its own argmax only, the modal sweep returned 4.2e-6 below
     the direct sweep on this loop (more than HINF_RTOL), which could accept a design the
-    direct sweep rejects.  Re-checked at each zoom's peak, it agrees to 1e-8."""
+    direct sweep rejects.  Re-checked at each zoom's peak, it agrees to 1e-8.
+
+    κ(V) of the nearly defective pair moves with LAPACK's rounding (9.2e7 when the loop was
+    found, 1.7e8 with numpy 2.4.6, above MODAL_MAX_COND, which then swept it directly), so
+    the bound is set above this loop's κ(V): the modal path is the one under test."""
+    from jaxsusp import verify
     from jaxsusp.verify import HINF_RTOL, hinf_norms, hinf_norms_direct
 
     A, B, C = _two_near_equal_resonances()
-    assert np.linalg.eigvals(A).real.max() < 0 and np.linalg.cond(np.linalg.eig(A)[1]) < 1e8
-    modal, direct = hinf_norms(A[None, None], B, C)[0, 0], hinf_norms_direct(A[None, None], B, C)[0, 0]
+    lam, V = np.linalg.eig(A)
+    kappa = np.linalg.cond(V)
+    assert lam.real.max() < 0 and 1e7 < kappa < 1e10
+    monkeypatch.setattr(verify, "MODAL_MAX_COND", 2.0 * kappa)
+    direct = hinf_norms_direct(A[None, None], B, C)[0, 0]
+    # the modal sweep alone (its own grid and zooms, no direct re-check) errs here
+    w, size = verify._grids(lam[None], 400, 1e-2, 1e5)
+    r = (C @ V)[0] * np.linalg.solve(V, B.astype(complex))[:, 0]
+    alone = verify._sweep(lambda ww: verify._gain_modal(lam[None], r[None], ww), w, size)[0][0]
+    assert abs(alone - direct) > HINF_RTOL * direct
+    modal = hinf_norms(A[None, None], B, C)[0, 0]
     assert abs(modal - direct) <= 1e-8 * direct < HINF_RTOL * direct
