@@ -43,8 +43,8 @@ import numpy as np
 
 from . import programs
 from .lmi_affine import AffineSDP, Unsupported, extract
-from .lmi_terms import (ALPHAS, blocks_at, chol, gershgorin, is_pd, logdet_terms, newton_step,
-                        phi_change, split_blocks, support)
+from .lmi_terms import (ALPHAS, Group, blocks_at, chol, elementary, gershgorin, is_pd, logdet_terms,
+                        newton_step, phi_change, split_blocks, support)
 from .lmi_backends import Answer, Attempt, CvxpyBackend, TryOutcome
 
 RUNNING, OPTIMAL, INFEASIBLE, FAILED = 0, 1, 2, 3
@@ -105,11 +105,11 @@ class IPMOptions:
 # One member (vmapped by the caller)
 
 
-def _barrier(Fa, sup, c, G, m, z0, opts: IPMOptions, R1, R2):
+def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
     """Phase 1, then phase 2, in one loop from z0 = (x, s); returns (x, status, steps, f₀).
 
     ``Fa``: the blocks with s·I added (the last coordinate of z is s, in every block's
-    support); ``c`` (n+1,): phase 2's linear objective (c₀, c) over x, or None with ``G``:
+    :class:`~jaxsusp.lmi_terms.Group`); ``c`` (n+1,): phase 2's linear objective (c₀, c) over x, or None with ``G``:
     (−log det's tensor, its coordinates).  Phase 1 minimises s with the box |x_i| < R1; at its
     first iterate with s < 0 the member sets s = 0 (x is strictly feasible: F(x) ≻ −s·I) and
     goes on as phase 2, over x alone in the box |x_i| < R2, from a new t₀.  One loop, not
@@ -128,7 +128,7 @@ def _barrier(Fa, sup, c, G, m, z0, opts: IPMOptions, R1, R2):
     def parts(z, two, R):
         """((f₀, ∇f₀, ∇²f₀, W of G), (∇, ∇², all blocks PD, W of the blocks)) at z, for the
         phase ``two`` (traced bool) is in; in phase 2 the s row and column are inert."""
-        _, g, H, ok, Ws = logdet_terms(Fa, sup, z)
+        _, g, H, ok, Ws = logdet_terms(Fa, groups, z)
         u, v = _room(z, R)
         g = g + on_x * (1.0 / u - 1.0 / v)
         H = H + jnp.diag(on_x * (1.0 / u**2 + 1.0 / v**2))
@@ -148,7 +148,7 @@ def _barrier(Fa, sup, c, G, m, z0, opts: IPMOptions, R1, R2):
 
     def change(z, d, t, fpart, Ws, alphas, two, R):
         """Exact change of t·f₀ + barrier along z + α·d for each α (+inf outside)."""
-        out = phi_change(Ws, sup, d, alphas)
+        out = phi_change(Ws, groups, d, alphas)
         u, v = (r[None] for r in _room(z, R))
         a = alphas[:, None] * d[None] * on_x[None]
         ok = jnp.all((a < u) & (-a < v), axis=1)
@@ -232,15 +232,15 @@ def _barrier(Fa, sup, c, G, m, z0, opts: IPMOptions, R1, R2):
     return z[:-1], status, it, f0
 
 
-def _solve(groups, sup, c, G, phat, start, m: int, opts: IPMOptions):
+def _solve(tensors, groups, c, G, phat, start, m: int, opts: IPMOptions):
     """Phase 1, then phase 2, for one member from its p̂ (P+1,).
 
     ``start`` (n,): a point to begin phase 2 from if it is strictly inside every block and the
     box (NaN: none); phase 1 then ends at its first step.  Returns x (n,), status, Newton
-    steps of both phases, f₀(x).  ``groups`` (k, P+1, n_g+1, s, s) depend on the coordinates
-    sup[g] only; ``G`` is None or (its tensor (P+1, n_G+1, s, s), its coordinates).
+    steps of both phases, f₀(x).  ``tensors`` (k, P+1, n_g+1, s, s) depend on the coordinates
+    of ``groups[g]`` only; ``G`` is None or (its tensor (P+1, n_G+1, s, s), its Group).
     """
-    Fs = [jnp.einsum("j,kjiab->kiab", phat, C) for C in groups]
+    Fs = [jnp.einsum("j,kjiab->kiab", phat, C) for C in tensors]
     cm = phat @ c
     Gm = None if G is None else jnp.einsum("j,jiab->iab", phat, G[0])
     n = cm.shape[0] - 1
@@ -250,14 +250,14 @@ def _solve(groups, sup, c, G, phat, start, m: int, opts: IPMOptions):
     # z = (x, s): every block gets + s·I; start x = 0, s above every block's Gershgorin bound
     Fa = [jnp.concatenate([F, jnp.broadcast_to(jnp.eye(F.shape[-1]), (F.shape[0], 1)
                                                + F.shape[-2:])], 1) for F in Fs]
-    sup_a = tuple(tuple(i) + (n,) for i in sup)
+    groups_a = tuple(g.with_identity(n) for g in groups)
     s0 = 1.0 + jnp.maximum(0.0, -jnp.min(jnp.array([jnp.min(gershgorin(F[:, 0])) for F in Fs])))
     xs = jnp.where(jnp.isfinite(start), start, 0.0)
     box2 = opts.box if G is None or opts.box_logdet is None else opts.box_logdet
     use = (jnp.all(jnp.isfinite(start)) & jnp.all(jnp.abs(xs) < box2)
-           & jnp.all(jnp.array([jnp.all(is_pd(chol(M))) for M in blocks_at(Fs, sup, xs)])))
+           & jnp.all(jnp.array([jnp.all(is_pd(chol(M))) for M in blocks_at(Fs, groups, xs)])))
     z0 = jnp.where(use, jnp.append(xs, -1e-300), jnp.append(jnp.zeros(n), s0))
-    x, status, it, f0 = _barrier(Fa, sup_a, None if G is not None else cm,
+    x, status, it, f0 = _barrier(Fa, groups_a, None if G is not None else cm,
                                  None if G is None else (Gm, G[1]), m + 2 * n, z0, opts,
                                  jnp.where(use, box2, opts.box1), box2)
     return x, jnp.where(finite, status, FAILED), it, f0
@@ -269,7 +269,8 @@ def _solve(groups, sup, c, G, phat, start, m: int, opts: IPMOptions):
 
 @partial(jax.jit, static_argnames=("sup", "sup_G", "m", "opts"))
 def _solve_batch(groups, c, G, phat, start, sup, sup_G, m: int, opts: IPMOptions):
-    """:func:`_solve` vmapped over the rows of p̂ (B, P+1) and start (B, n); float64."""
+    """:func:`_solve` vmapped over the rows of p̂ (B, P+1) and start (B, n); float64.
+    ``sup``, ``sup_G``: the :class:`~jaxsusp.lmi_terms.Group` of each tensor and of G."""
     GG = None if G is None else (G, sup_G)
     return jax.vmap(lambda p, z: _solve(groups, sup, c, GG, p, z, m, opts))(phat, start)
 
@@ -313,9 +314,13 @@ class BatchedSDP:
     def __init__(self, sdp: AffineSDP, opts: IPMOptions = IPMOptions()):
         self.sdp, self.opts = sdp, opts
         groups, self._sup = split_blocks(sdp.groups, sdp.n)
-        self._sup_G = None if sdp.G is None else support(sdp.G)
-        self._tensors = ([np.asarray(C) for C in groups], np.asarray(sdp.c), None if sdp.G is None
-                         else np.concatenate([sdp.G[:, :1], sdp.G[:, 1:][:, list(self._sup_G)]], 1))
+        G = None if sdp.G is None else support(sdp.G)
+        if G is not None:
+            G_t = np.concatenate([sdp.G[:, :1], sdp.G[:, 1:][:, list(G)]], 1)
+            G = Group(G, *(elementary(G_t) or (None, None)))
+        self._sup_G = G
+        self._tensors = ([np.asarray(C) for C in groups], np.asarray(sdp.c),
+                         None if G is None else G_t)
         self._on: dict = {}  # device → the tensors placed there
 
     def _placed(self, device):

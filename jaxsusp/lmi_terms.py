@@ -7,9 +7,31 @@ A block group is a stack F (k, n_g+1, s, s) of blocks F_k(x) = F[k, 0] + Σ_i x[
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+
+class Group(NamedTuple):
+    """What the solver knows of one block group before any data: static, hashable.
+
+    ``coords``: the coordinates x[coords] the group depends on.  ``rows``/``cols`` (one per
+    coordinate, or None): the group is *elementary*, coordinate q's matrix nonzero only at
+    (rows[q], cols[q]) and its mirror, as a symmetric matrix variable's entry is in a block
+    like Q ⪰ ηW; then its gradient and Hessian are read off F⁻¹ (:func:`logdet_terms`).
+    ``identity``: the last coordinate's matrix is I (phase 1's s), not in rows/cols.
+    """
+
+    coords: tuple
+    rows: tuple | None = None
+    cols: tuple | None = None
+    identity: bool = False
+
+    def with_identity(self, k: int) -> "Group":
+        """This group with coordinate ``k`` added last, its matrix I (phase 1's s·I)."""
+        return self._replace(coords=tuple(self.coords) + (int(k),), identity=True)
 
 
 
@@ -30,33 +52,60 @@ def tril_inv(L):
     return jax.scipy.linalg.solve_triangular(L, eye, lower=True)
 
 
-def blocks_at(Fs, sup, x):
+def blocks_at(Fs, groups, x):
     """Value of every block group at x: [(k, s, s)] from Fs [(k, n_g+1, s, s)], where group g
-    depends on the coordinates x[sup[g]] only."""
-    return [F[:, 0] + jnp.einsum("i,kiab->kab", x[np.asarray(i)], F[:, 1:])
-            for F, i in zip(Fs, sup)]
+    depends on the coordinates x[groups[g].coords] only."""
+    return [F[:, 0] + jnp.einsum("i,kiab->kab", x[np.asarray(g.coords)], F[:, 1:])
+            for F, g in zip(Fs, groups)]
 
 
-def logdet_terms(Fs, sup, x):
-    """−Σ_k log det F_k(x): value, gradient (n,), Hessian (n, n), PD flag and the W_ki.
+def logdet_terms(Fs, groups, x):
+    """−Σ_k log det F_k(x): value, gradient (n,), Hessian (n, n), PD flag, and per group what
+    :func:`phi_change` needs of it.
 
-    W_ki = L⁻¹ F_ki L⁻ᵀ (k, n_g, s, s) per group, over the group's own coordinates sup[g]
-    (the line search reuses them); each group's share of g and H is added at those.
+    A dense group: W_ki = L⁻¹ F_ki L⁻ᵀ (k, n_g, s, s) over its own coordinates; g_i = −tr W_ki,
+    H_ij = ⟨W_ki, W_kj⟩.  An elementary group (:class:`Group` ``rows``): F_q = u_q (E_ab + E_ba)
+    with Z = F⁻¹, so g_q = −2 u_q Z_ab and H_qr = 2 u_q u_r (Z_bc Z_ad + Z_bd Z_ac) for
+    (a, b) of q and (c, d) of r: gathers of Z instead of the n_g·s³ and n_g²·s² products
+    (stage 1's blocks of 6, 7 and 7 are elementary over 21, 27 and 27 coordinates).  Each
+    group's share of g and H is added at its coordinates.
     """
     n = x.shape[0]
-    val, g, H, ok, Ws = 0.0, jnp.zeros(n), jnp.zeros((n, n)), True, []
-    for F, i, M in zip(Fs, sup, blocks_at(Fs, sup, x)):
-        i = np.asarray(i)
+    val, g, H, ok, terms = 0.0, jnp.zeros(n), jnp.zeros((n, n)), True, []
+    for F, grp, M in zip(Fs, groups, blocks_at(Fs, groups, x)):
+        i = np.asarray(grp.coords)
         L = chol(M)
         ok = ok & jnp.all(is_pd(L))
         Li = tril_inv(L)
-        W = jnp.einsum("kab,kibc,kdc->kiad", Li, F[:, 1:], Li)
-        V = W.reshape(W.shape[0], len(i), -1)
         val = val - 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)))
-        g = g.at[i].add(-jnp.einsum("kiaa->i", W))
-        H = H.at[i[:, None], i[None, :]].add(jnp.einsum("kia,kja->ij", V, V))
-        Ws.append(W)
-    return val, g, H, ok, Ws
+        if grp.rows is None:
+            W = jnp.einsum("kab,kibc,kdc->kiad", Li, F[:, 1:], Li)
+            V = W.reshape(W.shape[0], len(i), -1)
+            gi, Hi, term = -jnp.einsum("kiaa->i", W), jnp.einsum("kia,kja->ij", V, V), W
+        else:
+            gi, Hi, term = _elementary(F[0], grp, Li[0])
+        g = g.at[i].add(gi)
+        H = H.at[i[:, None], i[None, :]].add(Hi)
+        terms.append(term)
+    return val, g, H, ok, terms
+
+
+def _elementary(F, grp: Group, Li):
+    """(g (n_g,), H (n_g, n_g), the line search's data) of one elementary block (n_g+1, s, s)
+    with L⁻¹ ``Li`` (s, s)."""
+    a, b = np.asarray(grp.rows), np.asarray(grp.cols)
+    q = np.arange(a.size)
+    u = F[1 + q, a, b] * np.where(a == b, 0.5, 1.0)  # F_q = u_q (E_ab + E_ba)
+    Z = Li.T @ Li
+    g = -2.0 * u * Z[a, b]
+    H = 2.0 * u[:, None] * u[None, :] * (Z[b[:, None], a[None, :]] * Z[a[:, None], b[None, :]]
+                                          + Z[b[:, None], b[None, :]] * Z[a[:, None], a[None, :]])
+    if grp.identity:  # s·I: tr(Z·Z·F_q), tr(Z·Z), tr(Z)
+        Z2 = Z @ Z
+        hs = 2.0 * u * Z2[a, b]
+        g = jnp.append(g, -jnp.trace(Z))
+        H = jnp.block([[H, hs[:, None]], [hs[None, :], jnp.sum(Z * Z)[None, None]]])
+    return g, H, (Li, u)
 
 
 def newton_step(H, gr):
@@ -89,11 +138,23 @@ def newton_step(H, gr):
 ALPHAS = (8.0, 2.0, 1.0, 0.6, 0.4, 0.25, 0.12, 0.05)
 
 
-def phi_change(Ws, sup, d, alphas):
-    """−Σ_k log det(I + α·D_k), D_k = Σ_i d_i W_ki, for each α (na,): +inf where not PD."""
+def phi_change(terms, groups, d, alphas):
+    """−Σ_k log det(I + α·D_k), D_k = L⁻¹ (Σ_i d_i F_ki) L⁻ᵀ, for each α (na,): +inf where not
+    PD.  ``terms``: :func:`logdet_terms`' per group."""
     out = jnp.zeros(alphas.shape)
-    for W, i in zip(Ws, sup):
-        D = jnp.einsum("i,kiab->kab", d[np.asarray(i)], W)
+    for term, grp in zip(terms, groups):
+        di = d[np.asarray(grp.coords)]
+        if grp.rows is None:
+            D = jnp.einsum("i,kiab->kab", di, term)
+        else:
+            Li, u = term
+            a, b = np.asarray(grp.rows), np.asarray(grp.cols)
+            s = Li.shape[-1]
+            w = di[: a.size] * u
+            Fd = jnp.zeros((s, s)).at[a, b].add(w).at[b, a].add(w)
+            if grp.identity:
+                Fd = Fd + di[-1] * jnp.eye(s)
+            D = (Li @ Fd @ Li.T)[None]
         ld, pd = logdet_small(jnp.eye(D.shape[-1]) + alphas[:, None, None, None] * D[None])
         out = out + jnp.where(jnp.all(pd, axis=-1), -ld.sum(axis=-1), jnp.inf)
     return out
@@ -136,17 +197,37 @@ def support(C) -> tuple:
     return tuple(int(i) for i in np.flatnonzero(np.any(T.reshape(len(T), -1) != 0, axis=1)))
 
 
+def elementary(C) -> tuple | None:
+    """(rows, cols) if every coordinate's matrix in a block tensor (P+1, n_g+1, s, s) is
+    nonzero only at one entry (a, b) and its mirror (b, a), with equal coefficients, for
+    every parameter; else None."""
+    T = np.moveaxis(np.asarray(C), 1, 0)[1:]  # (n_g, P+1, s, s)
+    rows, cols = [], []
+    for Tq in T:
+        nz = np.argwhere(np.any(Tq != 0, axis=0))
+        if len(nz) == 0 or len(nz) > 2 or not np.array_equal(Tq, np.swapaxes(Tq, -1, -2)):
+            return None
+        a, b = nz[0]
+        if len(nz) == 2 and not (a != b and (nz[1] == (b, a)).all()) or len(nz) == 1 and a != b:
+            return None
+        rows.append(int(a))
+        cols.append(int(b))
+    return tuple(rows), tuple(cols)
+
+
 def split_blocks(groups: dict, n: int) -> tuple[list, tuple]:
     """Each block of size > 1 on its own, over the coordinates it depends on; 1×1 blocks stay
-    one group over all n.  Returns (tensors (k, P+1, n_g+1, s, s), coordinates per group).
+    one group over all n.  Returns (tensors (k, P+1, n_g+1, s, s), a :class:`Group` each).
 
     Why: the W and Hessian of a block cost n_g·s³ and n_g²·s²; stage 1's blocks depend on 29,
     29, 27, 27 and 21 of the 35 coordinates (the (19) of one vertex has not the other's Ỹ).
     """
-    out, sup = [], []
+    out, desc = [], []
     for s, C in groups.items():
         for Cb in ([C] if s == 1 else [C[k:k + 1] for k in range(C.shape[0])]):
             i = tuple(range(n)) if s == 1 else support(Cb)
-            out.append(np.concatenate([Cb[:, :, :1], Cb[:, :, 1:][:, :, list(i)]], 2))
-            sup.append(i)
-    return out, tuple(sup)
+            T = np.concatenate([Cb[:, :, :1], Cb[:, :, 1:][:, :, list(i)]], 2)
+            pattern = elementary(T[0]) if s > 1 else None
+            out.append(T)
+            desc.append(Group(i) if pattern is None else Group(i, *pattern))
+    return out, tuple(desc)

@@ -301,3 +301,71 @@ def test_logdet_small_matches_numpy_on_pd_and_indefinite_stacks():
         want[8] = False
         assert list(pd) == list(want), s
         np.testing.assert_allclose(ld[pd], ref[pd], rtol=1e-11, atol=1e-11)
+
+
+def test_elementary_blocks_give_the_barrier_terms_of_numpy_inverses(engines):
+    """Blocks whose coordinates each sit at one entry and its mirror (Q ⪰ ηW, the (23)
+    blocks, stage 2's log det Q̃) take their gradient, Hessian and line-search change from
+    gathers of F⁻¹.  Against numpy, on stage 1 (with phase 1's s·I) and stage 2's G:
+    g_i = −tr(F⁻¹F_i), H_ij = tr(F⁻¹F_iF⁻¹F_j) by explicit inverses, and the change by
+    slogdet of F(x + αd) − slogdet of F(x); a tensor with three entries or an unequal mirror
+    is not taken for elementary."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxsusp.lmi_terms import Group, elementary, logdet_terms, phi_change, split_blocks, support
+    from jaxsusp.synthesis import CRITERIA
+
+    J, _ = engines
+    f1 = J.problem()
+    f2 = J.problem("logdet", CRITERIA["logdet"], gamma_cap=True)
+    rng = np.random.default_rng(7)
+    cases = []
+    sdp = extract(f1.problem)
+    T, groups = split_blocks(sdp.groups, sdp.n)
+    sizes = sorted(F.shape[-1] for F, g in zip(T, groups) if g.rows is not None)
+    assert sizes == [6, 7, 7]  # stage 1: Q ⪰ ηW and the two (23); the (19) blocks stay dense
+    ph = rng.standard_normal(T[0].shape[1])
+    Fs = [np.einsum("j,kjiab->kiab", ph, C) for C in T]
+    Fa = [np.concatenate([F, np.broadcast_to(np.eye(F.shape[-1]), (F.shape[0], 1) + F.shape[-2:])], 1)
+          for F in Fs]
+    cases.append((Fa, tuple(g.with_identity(sdp.n) for g in groups), sdp.n + 1))
+    sdp2 = extract(f2.problem)
+    iG = support(sdp2.G)
+    G_t = np.concatenate([sdp2.G[:, :1], sdp2.G[:, 1:][:, list(iG)]], 1)
+    pat = elementary(G_t)
+    assert pat is not None
+    cases.append(([np.einsum("j,jiab->iab", rng.standard_normal(G_t.shape[0]), G_t)[None]],
+                  (Group(iG, *pat),), sdp2.n))
+    for Fs, groups, n in cases:
+        for F in Fs:  # a point where every block is PD: a large constant part
+            F[:, 0] = F[:, 0] + (np.abs(F[:, 1:]).sum(axis=1).max() * 3 + 1) * np.eye(F.shape[-1])
+        x, d = rng.uniform(-0.3, 0.3, n), 0.1 * rng.standard_normal(n)
+        alphas = np.array([8.0, 1.0, 0.25, 0.05])
+        with jax.enable_x64(True):
+            _, g, H, ok, terms = logdet_terms([jnp.asarray(F) for F in Fs], groups, jnp.asarray(x))
+            dphi = phi_change(terms, groups, jnp.asarray(d), jnp.asarray(alphas))
+        g_ref, H_ref, phi_ref = np.zeros(n), np.zeros((n, n)), np.zeros(len(alphas))
+        for F, grp in zip(Fs, groups):
+            i = np.asarray(grp.coords)
+            for k in range(F.shape[0]):
+                M = F[k, 0] + np.einsum("i,iab->ab", x[i], F[k, 1:])
+                Z = np.linalg.inv(M)
+                P = np.einsum("ab,ibc->iac", Z, F[k, 1:])
+                g_ref[i] -= np.einsum("iaa->i", P)
+                H_ref[np.ix_(i, i)] += np.einsum("iab,jba->ij", P, P)
+                D = np.einsum("i,iab->ab", d[i], F[k, 1:])
+                phi_ref -= [np.linalg.slogdet(M + a * D)[1] - np.linalg.slogdet(M)[1] for a in alphas]
+        assert bool(ok)
+        np.testing.assert_allclose(np.asarray(g), g_ref, rtol=1e-10, atol=1e-12 * np.abs(g_ref).max())
+        np.testing.assert_allclose(np.asarray(H), H_ref, rtol=1e-9, atol=1e-12 * np.abs(H_ref).max())
+        np.testing.assert_allclose(np.asarray(dphi), phi_ref, rtol=1e-9, atol=1e-12)
+    C = np.zeros((2, 3, 3, 3))
+    C[0, 1, 0, 1] = C[0, 1, 1, 0] = 1.0
+    C[1, 2, 2, 2] = 2.0
+    assert elementary(C) == ((0, 2), (1, 2))
+    three = C.copy()
+    three[0, 1, 2, 2] = 1.0
+    lopsided = C.copy()
+    lopsided[1, 1, 1, 0] = 0.5
+    assert elementary(three) is None and elementary(lopsided) is None
