@@ -66,7 +66,8 @@ def compare_jax(pts, criterion: str = "logdet", box_logdet: float | None = None)
     ``box_logdet``: the JAX rung's box for a log-det objective (None: its default, the box of
     stage 1).  logdet_travel's bound Q̃₀₀ ≤ 64/ρ_p exceeds the default box 1e7 below
     ρ_p = 6.4e-6, where the box, not the bound, then decides the JAX answer."""
-    from jaxsusp.lmi_ipm import IPMOptions, JaxBackend
+    from jaxsusp.lmi_ipm import IPMOptions
+    from jaxsusp.lmi_jax import JaxBackend
     from jaxsusp.synthesis import DesignProblem
 
     J = DesignProblem(backend=JaxBackend(IPMOptions(box_logdet=box_logdet)))
@@ -143,7 +144,8 @@ def box_sweep(pt=(0.3, 1e-4), boxes=(1e6, 1e7, 1e8), delta: float = 0.1) -> list
     stage-2 problem has no maximum and the box decides the answer.  Each box compiles anew.
     """
     from jaxsusp.lmi import LMIEngine, LMIPoint
-    from jaxsusp.lmi_ipm import IPMOptions, JaxBackend
+    from jaxsusp.lmi_ipm import IPMOptions
+    from jaxsusp.lmi_jax import JaxBackend
     from jaxsusp.synthesis import CRITERIA
 
     out = []

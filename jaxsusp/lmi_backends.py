@@ -3,7 +3,7 @@
 A backend receives a compiled cvxpy problem (DPP: its cone data is an affine function of the
 Parameters), a list of parameter assignments and one rung of the retry ladder, and returns
 one :class:`Answer` per assignment.  :class:`CvxpyBackend` solves them one after the other
-with cvxpy's solvers; ``"jax"`` (:class:`jaxsusp.lmi_ipm.JaxBackend`) reads the affine map
+with cvxpy's solvers; ``"jax"`` (:class:`jaxsusp.lmi_jax.JaxBackend`) reads the affine map
 once and solves all assignments in one batched barrier method, with cvxpy's ladder behind
 it for whatever it does not verify.  A backend
 never decides what is certified: the engine verifies every answer.
@@ -122,7 +122,7 @@ class CvxpyBackend:
 
 def _jax_backend() -> Backend:
     """The batched JAX barrier method (imported on first use: it pulls in jax.numpy)."""
-    from .lmi_ipm import JaxBackend
+    from .lmi_jax import JaxBackend
 
     return JaxBackend()
 

@@ -1,0 +1,83 @@
+"""The JAX rung of the LMI engine: the batched barrier method (:mod:`jaxsusp.lmi_ipm`) behind
+the engine's :class:`~jaxsusp.lmi_backends.Backend` interface, cvxpy's rungs after it."""
+
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+import numpy as np
+
+from . import programs
+from .lmi_affine import Unsupported, extract
+from .lmi_backends import Answer, Attempt, CvxpyBackend, TryOutcome
+from .lmi_ipm import FAILED, INFEASIBLE, OPTIMAL, BatchedSDP, IPMOptions
+
+_WORDS = {OPTIMAL: "optimal", INFEASIBLE: "infeasible", FAILED: "failed"}
+
+
+class JaxBackend:
+    """:class:`~jaxsusp.lmi_backends.Backend` with the batched barrier method as first rung.
+
+    Ladder: 'auto' = JAX, then cvxpy's (Clarabel rungs, SCS) for whatever did not verify;
+    'jax' = JAX alone; 'clarabel' / 'scs' = cvxpy's rungs alone.  A formulation that
+    :func:`~jaxsusp.lmi_affine.extract` cannot read gets FAILED answers at the JAX rung
+    (the next rungs then solve it), so nothing a client builds is refused.
+    """
+
+    name = "jax"
+
+    def __init__(self, opts: IPMOptions = IPMOptions()):
+        self.opts = opts
+        self._cvxpy = CvxpyBackend()
+        self._compiled: dict = {}  # id(problem) → (problem, BatchedSDP or the reason why not)
+
+    def attempts(self, solver: str) -> Sequence[Attempt]:
+        name = "AUTO" if solver is None else str(solver).upper()
+        if name == "JAX":
+            return [Attempt("JAX")]
+        if name == "AUTO":
+            return [Attempt("JAX"), *self._cvxpy.attempts("auto")]
+        return self._cvxpy.attempts(solver)
+
+    def batched(self, problem) -> BatchedSDP | str:
+        """The formulation's tensors (extracted once per problem), or why it cannot be read."""
+        key = id(problem)
+        if key not in self._compiled:
+            try:
+                got: BatchedSDP | str = BatchedSDP(extract(problem, cache=programs.cache_dir()), self.opts)
+            except Unsupported as e:
+                got = str(e)
+            self._compiled[key] = (problem, got)
+        return self._compiled[key][1]
+
+    def solve(self, problem, assignments, attempt, read, start=None) -> list[Answer]:
+        """One rung for all assignments; ``start`` (optional): per assignment, values of
+        ``read`` (or None) to begin phase 2 from where they are strictly feasible."""
+        if attempt.solver != "JAX":
+            return self._cvxpy.solve(problem, assignments, attempt, read)
+        t0 = time.perf_counter()
+        S = self.batched(problem)
+        if isinstance(S, str):
+            return [Answer(TryOutcome.FAILED, f"unsupported formulation ({S})")] * len(assignments)
+        rows = []
+        for a in assignments:
+            try:
+                rows.append(S.sdp.phat(a))
+            except (Unsupported, ValueError, TypeError):  # a member without usable values
+                rows.append(np.full(1 + sum(S.sdp.sizes), np.nan))
+        x0 = np.full((len(rows), S.sdp.n), np.nan)
+        for j, vals in enumerate(start or []):
+            if vals is not None:
+                x0[j] = S.sdp.coordinates(dict(zip(read, vals)))
+        res = S.solve(np.array(rows).reshape(len(rows), -1), x0)
+        dt = (time.perf_counter() - t0) / max(len(assignments), 1)  # the batch's share
+        out = []
+        for x, st, it in zip(res.x, res.status, res.iterations):
+            word = f"{_WORDS.get(int(st), 'failed')} ({int(it)} Newton steps)"
+            if st == OPTIMAL:
+                out.append(Answer(TryOutcome.SOLVED, word, S.sdp.values(x, read), dt))
+            else:
+                out.append(Answer(TryOutcome.INFEASIBLE if st == INFEASIBLE else
+                                  TryOutcome.FAILED, word, seconds=dt))
+        return out
