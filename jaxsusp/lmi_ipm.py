@@ -105,8 +105,8 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
     """Phase 1, then phase 2, in one loop from z0 = (x, s); returns (x, status, steps, f₀).
 
     ``Fa``: the blocks with s·I added (the last coordinate of z is s, in every block's
-    :class:`~jaxsusp.lmi_terms.Group`); ``c`` (n+1,): phase 2's linear objective (c₀, c) over x, or None with ``G``:
-    (−log det's tensor, its coordinates).  Phase 1 minimises s with the box |x_i| < R1; at its
+    :class:`~jaxsusp.lmi_terms.Group`); ``c`` (n+1,): phase 2's linear objective (c₀, c)
+    over x, or None with ``G``: (−log det's tensor, its Group).  Phase 1 minimises s with the box |x_i| < R1; at its
     first iterate with s < 0 the member sets s = 0 (x is strictly feasible: F(x) ≻ −s·I) and
     goes on as phase 2, over x alone in the box |x_i| < R2, from a new t₀.  One loop, not
     two: the two phases' bodies compiled as one program took 8.6 s to compile, one of them
@@ -263,12 +263,12 @@ def _solve(tensors, groups, c, G, phat, start, m: int, opts: IPMOptions):
 # Batches
 
 
-@partial(jax.jit, static_argnames=("sup", "sup_G", "m", "opts"))
-def _solve_batch(groups, c, G, phat, start, sup, sup_G, m: int, opts: IPMOptions):
+@partial(jax.jit, static_argnames=("groups", "group_G", "m", "opts"))
+def _solve_batch(tensors, c, G, phat, start, groups, group_G, m: int, opts: IPMOptions):
     """:func:`_solve` vmapped over the rows of p̂ (B, P+1) and start (B, n); float64.
-    ``sup``, ``sup_G``: the :class:`~jaxsusp.lmi_terms.Group` of each tensor and of G."""
-    GG = None if G is None else (G, sup_G)
-    return jax.vmap(lambda p, z: _solve(groups, sup, c, GG, p, z, m, opts))(phat, start)
+    ``groups``, ``group_G``: the :class:`~jaxsusp.lmi_terms.Group` of each tensor and of G."""
+    GG = None if G is None else (G, group_G)
+    return jax.vmap(lambda p, z: _solve(tensors, groups, c, GG, p, z, m, opts))(phat, start)
 
 
 #: Rows per jitted call.  A stage-1 batch of 128 on this 2-core CPU never returned (every
@@ -309,14 +309,13 @@ class BatchedSDP:
 
     def __init__(self, sdp: AffineSDP, opts: IPMOptions = IPMOptions()):
         self.sdp, self.opts = sdp, opts
-        groups, self._sup = split_blocks(sdp.groups, sdp.n)
-        G = None if sdp.G is None else support(sdp.G)
-        if G is not None:
-            G_t = np.concatenate([sdp.G[:, :1], sdp.G[:, 1:][:, list(G)]], 1)
-            G = Group(G, *(elementary(G_t) or (None, None)))
-        self._sup_G = G
-        self._tensors = ([np.asarray(C) for C in groups], np.asarray(sdp.c),
-                         None if G is None else G_t)
+        tensors, self._groups = split_blocks(sdp.groups, sdp.n)
+        self._group_G, G = None, None
+        if sdp.G is not None:
+            coords = support(sdp.G)
+            G = np.concatenate([sdp.G[:, :1], sdp.G[:, 1:][:, list(coords)]], 1)
+            self._group_G = Group(coords, *(elementary(G) or (None, None)))
+        self._tensors = ([np.asarray(C) for C in tensors], np.asarray(sdp.c), G)
         self._on: dict = {}  # device → the tensors placed there
 
     def _placed(self, device):
@@ -353,13 +352,13 @@ class BatchedSDP:
         """One chunk's solve started on ``device`` (padded to CHUNK rows); returns (rows, outputs)."""
         B = phat.shape[0]
         k = CHUNK - B
-        groups, c, G = self._placed(device)
+        tensors, c, G = self._placed(device)
         with jax.enable_x64(True):
             rows = jax.device_put((np.concatenate([phat, np.repeat(phat[:1], k, 0)]),
                                    np.concatenate([start, np.repeat(start[:1], k, 0)])), device)
             out = programs.call(
-                _solve_batch, dict(groups=groups, c=c, G=G, phat=rows[0], start=rows[1]),
-                dict(sup=self._sup, sup_G=self._sup_G, m=self.sdp.m, opts=self.opts), "lmi")
+                _solve_batch, dict(tensors=tensors, c=c, G=G, phat=rows[0], start=rows[1]),
+                dict(groups=self._groups, group_G=self._group_G, m=self.sdp.m, opts=self.opts), "lmi")
         return B, out
 
     def _collect(self, B: int, out) -> Result:

@@ -1,8 +1,8 @@
 """The terms of one member's barrier Newton step, over block groups (for :mod:`jaxsusp.lmi_ipm`).
 
-A block group is a stack F (k, n_g+1, s, s) of blocks F_k(x) = F[k, 0] + Σ_i x[sup_i]·F[k, 1+i]
-(all ⪰ 0) that depend on the coordinates sup (n_g,) only.  Everything here is for one member
-(vmapped by the caller), float64, with fixed shapes.
+A block group is a stack F (k, n_g+1, s, s) of blocks F_k(x) = F[k, 0] + Σ_i x[c_i]·F[k, 1+i]
+(all ⪰ 0) that depend on the coordinates c (n_g,) of its :class:`Group` only.  Everything here
+is for one member (vmapped by the caller), float64, with fixed shapes.
 """
 
 from __future__ import annotations
@@ -32,7 +32,6 @@ class Group(NamedTuple):
     def with_identity(self, k: int) -> "Group":
         """This group with coordinate ``k`` added last, its matrix I (phase 1's s·I)."""
         return self._replace(coords=tuple(self.coords) + (int(k),), identity=True)
-
 
 
 def chol(M):
