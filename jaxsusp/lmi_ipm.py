@@ -41,8 +41,8 @@ import numpy as np
 
 from . import programs
 from .lmi_affine import AffineSDP
-from .lmi_terms import (ALPHAS, Group, blocks_at, chol, elementary, gershgorin, is_pd, logdet_terms,
-                        newton_step, phi_change, split_blocks, support)
+from .lmi_terms import (ALPHAS, blocks_at, chol, gershgorin, is_pd, logdet_terms, newton_step,
+                        phi_change, restricted, split_blocks)
 
 RUNNING, OPTIMAL, INFEASIBLE, FAILED = 0, 1, 2, 3
 
@@ -106,9 +106,9 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
 
     ``Fa``: the blocks with s·I added (the last coordinate of z is s, in every block's
     :class:`~jaxsusp.lmi_terms.Group`); ``c`` (n+1,): phase 2's linear objective (c₀, c)
-    over x, or None with ``G``: (−log det's tensor, its Group).  Phase 1 minimises s with the box |x_i| < R1; at its
-    first iterate with s < 0 the member sets s = 0 (x is strictly feasible: F(x) ≻ −s·I) and
-    goes on as phase 2, over x alone in the box |x_i| < R2, from a new t₀.  One loop, not
+    over x, or None with ``G``: (−log det's tensor, its Group).  Phase 1 minimises s with
+    the box |x_i| < R1; at its first iterate with s < 0 the member sets s = 0 (x is strictly
+    feasible: F(x) ≻ −s·I) and goes on as phase 2, over x alone in the box |x_i| < R2, from a new t₀.  One loop, not
     two: the two phases' bodies compiled as one program took 8.6 s to compile, one of them
     4.9 s (stage 1, 2-core CPU), and every worker of a search compiles each stage once.
     """
@@ -310,11 +310,7 @@ class BatchedSDP:
     def __init__(self, sdp: AffineSDP, opts: IPMOptions = IPMOptions()):
         self.sdp, self.opts = sdp, opts
         tensors, self._groups = split_blocks(sdp.groups, sdp.n)
-        self._group_G, G = None, None
-        if sdp.G is not None:
-            coords = support(sdp.G)
-            G = np.concatenate([sdp.G[:, :1], sdp.G[:, 1:][:, list(coords)]], 1)
-            self._group_G = Group(coords, *(elementary(G) or (None, None)))
+        G, self._group_G = (None, None) if sdp.G is None else restricted(sdp.G)
         self._tensors = ([np.asarray(C) for C in tensors], np.asarray(sdp.c), G)
         self._on: dict = {}  # device → the tensors placed there
 

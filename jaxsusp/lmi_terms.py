@@ -203,15 +203,24 @@ def elementary(C) -> tuple | None:
     T = np.moveaxis(np.asarray(C), 1, 0)[1:]  # (n_g, P+1, s, s)
     rows, cols = [], []
     for Tq in T:
-        nz = np.argwhere(np.any(Tq != 0, axis=0))
-        if len(nz) == 0 or len(nz) > 2 or not np.array_equal(Tq, np.swapaxes(Tq, -1, -2)):
+        nz = [tuple(int(v) for v in e) for e in np.argwhere(np.any(Tq != 0, axis=0))]
+        if not nz or set(nz) != {nz[0], nz[0][::-1]} or not np.array_equal(Tq, np.swapaxes(Tq, -1, -2)):
             return None
-        a, b = nz[0]
-        if len(nz) == 2 and not (a != b and (nz[1] == (b, a)).all()) or len(nz) == 1 and a != b:
-            return None
-        rows.append(int(a))
-        cols.append(int(b))
+        rows.append(nz[0][0])
+        cols.append(nz[0][1])
     return tuple(rows), tuple(cols)
+
+
+def restricted(C, coords: tuple | None = None) -> tuple[np.ndarray, Group]:
+    """A coefficient tensor (…, P+1, n+1, s, s) cut to the coordinates it depends on (or to
+    ``coords``), and its :class:`Group` (elementary where :func:`elementary` says so; never
+    for 1×1 blocks, which stay one dense group)."""
+    C = np.asarray(C)
+    i = support(C) if coords is None else tuple(coords)
+    T = np.concatenate([C[..., :1, :, :], C[..., 1:, :, :][..., list(i), :, :]], axis=-3)
+    one = T.reshape((-1,) + T.shape[-4:])
+    pattern = elementary(one[0]) if T.shape[-1] > 1 and len(one) == 1 else None
+    return T, Group(i) if pattern is None else Group(i, *pattern)
 
 
 def split_blocks(groups: dict, n: int) -> tuple[list, tuple]:
@@ -221,12 +230,6 @@ def split_blocks(groups: dict, n: int) -> tuple[list, tuple]:
     Why: the W and Hessian of a block cost n_g·s³ and n_g²·s²; stage 1's blocks depend on 29,
     29, 27, 27 and 21 of the 35 coordinates (the (19) of one vertex has not the other's Ỹ).
     """
-    out, desc = [], []
-    for s, C in groups.items():
-        for Cb in ([C] if s == 1 else [C[k:k + 1] for k in range(C.shape[0])]):
-            i = tuple(range(n)) if s == 1 else support(Cb)
-            T = np.concatenate([Cb[:, :, :1], Cb[:, :, 1:][:, :, list(i)]], 2)
-            pattern = elementary(T[0]) if s > 1 else None
-            out.append(T)
-            desc.append(Group(i) if pattern is None else Group(i, *pattern))
-    return out, tuple(desc)
+    cut = [restricted(C, tuple(range(n))) if s == 1 else restricted(C[k:k + 1])
+           for s, C in groups.items() for k in ([0] if s == 1 else range(C.shape[0]))]
+    return [T for T, _ in cut], tuple(g for _, g in cut)
