@@ -245,7 +245,9 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
                     fine = jax.vmap(lambda x0, w0, row, inp: advance(x0, w0, t0, row, refine * substeps,
                                                                      _field_of(*inp)))(
                         *jax.tree_util.tree_map(lambda a: a[idx], ins))
-                    pos = jnp.argmax(idx == _member_index(axes))
+                    # this member's row among the gathered: how many crossed before it
+                    # (nonzero lists them in order), not a search of idx per member
+                    pos = jnp.cumsum(flat_c)[_member_index(axes)] - 1
                     return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a[pos], b), fine, (x, w))
 
                 n_crossed = jax.lax.psum(c.astype(jnp.int32), axes)
@@ -294,10 +296,15 @@ def _batched_as(tree, like):
 
 #: The repeat of crossing intervals gathers the members that crossed, up to 1/REPEAT_FRACTION of
 #: the batch (on each device; at least REPEAT_MIN); more than that, and it repeats the whole
-#: batch.  Measured against the whole-batch repeat alone, four interleaved pairs, load ~1.8:
-#: 800 diverse grid designs on the 7 train scenarios 13.2–17.0 s against 15.8–21.1 s (the same
-#: metrics to 1e-14).  On bench_sim's alike sets, which cross together, no difference on a
-#: quiet machine (2080–2134 against 2071–2163 design-sims/s at N = 4096, best of 5, 3 rounds).
+#: batch.  Each member finds its row among the gathered by a running count of the crossings
+#: (an O(n) cumsum); a search of the gathered indices per member was O(n·cap) per interval
+#: and cost more than the repeat it saved.  Measured on the 800 designs of a 40 × 40 grid's
+#: second chunk, 7 train scenarios (second and third calls, interleaved rounds): 8.9–9.8 s
+#: against 11.2–11.8 s with that search, and 10.4–12.0 s for the whole-batch repeat alone
+#: (the first chunk, whose time is mostly the Rosenbrock group's: 12.7–13.1 against
+#: 13.4–14.0 s); the metrics of all 1600 grid designs bit for bit the same.  In a diverse batch a member crosses in about 2 % of the intervals (24 rk4x1 grid
+#: designs); gathering up to 1/4 or 1/16 instead of 1/8 was no faster (9.3–9.7, 8.4–9.0 s).
+#: On bench_sim's alike sets, which cross together, the crossing intervals are few.
 REPEAT_FRACTION = 8
 REPEAT_MIN = 8
 #: ... in batches of at least this many members per device.  In smaller ones the repeat costs
