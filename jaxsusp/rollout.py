@@ -183,7 +183,8 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
     def step(x, h, w, wm, w1, field=field):  # x: the tuple of the 6 components (see the carry below)
         if rk4:
             return rk4_step(field, x, h, w, wm, w1, solver.unroll_stages)
-        return components(ros2_step(field, jnp.stack(x), h, w, w1, jac))
+        return components(ros2_step(field, x, h, w, w1, jac) if jac is not None
+                          else ros2_step(field, jnp.stack(x), h, w, w1))
 
     def advance(x, w, t0, row, count, field=field):
         """(x, w) after one sample interval of ``count`` steps from ``x`` (of ``field``)."""

@@ -151,43 +151,76 @@ class LowRankJacobian(eqx.Module):
 
 
 def ros2_step(field, x, h, w0, w1, jac: LowRankJacobian | None = None):
-    """One ROS2 step of ``ẋ = field(x, w)`` [6-vector] with step ``h`` [s], road velocity
-    ``w0``/``w1`` at the step's start/end [m/s]:
+    """One ROS2 step of ``ẋ = field(x, w)`` with step ``h`` [s], road velocity ``w0``/``w1``
+    at the step's start/end [m/s]:
 
         (I − γhJ) k1 = f(x, w0),   (I − γhJ) k2 = f(x + h k1, w1) − 2 k1,
         x⁺ = x + h (3/2 k1 + 1/2 k2),           J = ∂f/∂x at (x, w0).
 
-    ``jac`` (:class:`LowRankJacobian`): solve by its structure; None: a dense 6×6 LU.
+    ``jac`` (:class:`LowRankJacobian`): solve by its structure, on the state as the tuple of
+    its 6 components (an array ``(6,)`` is split into one), returning a tuple; None: a dense
+    6×6 LU on the array ``x`` ``(6,)``, returning an array.
     """
-    n = x.shape[0]
     if jac is None:
+        n = x.shape[0]
         f0, jvp = jax.linearize(lambda y: field(y, w0), x)
         J = jax.vmap(jvp, out_axes=1)(jnp.eye(n, dtype=x.dtype))
         lu = jax.scipy.linalg.lu_factor(jnp.eye(n, dtype=x.dtype) - (ROS2_GAMMA * h) * J)
+        k1 = jax.scipy.linalg.lu_solve(lu, f0)
+        k2 = jax.scipy.linalg.lu_solve(lu, field(x + h * k1, w1) - 2.0 * k1)
+        return x + h * (1.5 * k1 + 0.5 * k2)
+    # Every product below is a sum of scalar products over the components, not a matrix
+    # product: under jax.vmap a matrix product is a batched dot, a kernel of its own that
+    # fuses with nothing (see jaxsusp.dynamics._affine).  Measured, the stiff grid designs of
+    # a 40 × 40 grid on the 7 train scenarios (second and third calls): 192 of them (padded
+    # to 256) in 2.9 s against 5.6–5.8 s with matrix products, 128 in 1.74–1.84 against
+    # 2.59–2.72 s, 16 in 0.55 against 0.81 s.
+    x = _parts(x)
+    n, rows = len(x), jac.rows
 
-        def solve(r):
-            return jax.scipy.linalg.lu_solve(lu, r)
-    else:
-        f0, vjp = jax.vjp(lambda y: field(y, w0), x)
-        eye = jnp.eye(n, dtype=x.dtype)
-        Vt = jnp.stack([vjp(eye[r])[0] - jac.A[r] for r in jac.rows])  # d_rᵀ, (k, 6)
-        C = jnp.eye(len(jac.rows), dtype=x.dtype) - Vt @ jac.Z  # capacitance, (k, k)
+    def f(y, w):
+        return _parts(field(y, w))
 
-        def solve(r):
-            y = jac.Minv @ r
-            return y + jac.Z @ _solve_small(C, Vt @ y)
+    f0, vjp = jax.vjp(lambda y: f(y, w0), x)
+    # d_rᵀ = ∂f_r/∂x − A_r: one vector-Jacobian product per nonlinear row
+    Vt = [tuple(g - jac.A[r, j] for j, g in enumerate(vjp(tuple(
+        jnp.ones_like(v) if i == r else jnp.zeros_like(v) for i, v in enumerate(f0)))[0]))
+        for r in rows]
+    C = [[(1.0 if a == b else 0.0) - _dot(Vt[a], [jac.Z[j, b] for j in range(n)]) for b in range(len(rows))]
+         for a in range(len(rows))]  # the capacitance I − Vᵀ·Minv·U, (k, k)
+
+    def solve(r):
+        y = [_dot([jac.Minv[i, j] for j in range(n)], r) for i in range(n)]
+        s = _solve_small(C, [_dot(v, y) for v in Vt])
+        return [y[i] + _dot([jac.Z[i, b] for b in range(len(rows))], s) for i in range(n)]
+
     k1 = solve(f0)
-    k2 = solve(field(x + h * k1, w1) - 2.0 * k1)
-    return x + h * (1.5 * k1 + 0.5 * k2)
+    f1 = f(tuple(x[i] + h * k1[i] for i in range(n)), w1)
+    k2 = solve([f1[i] - 2.0 * k1[i] for i in range(n)])
+    return tuple(x[i] + h * (1.5 * k1[i] + 0.5 * k2[i]) for i in range(n))
+
+
+def _parts(x) -> tuple:
+    """A state as the tuple of its components: a tuple as it is, an array ``(6,)`` split."""
+    return tuple(x) if isinstance(x, (tuple, list)) else tuple(x[i] for i in range(x.shape[0]))
+
+
+def _dot(a, b):
+    """Σ a_i·b_i over two sequences of scalars (or of arrays alike), term by term."""
+    acc = a[0] * b[0]
+    for u, v in zip(a[1:], b[1:]):
+        acc = acc + u * v
+    return acc
 
 
 def _solve_small(C, b):
-    """C⁻¹ b for the k×k capacitance matrix; k = 2 in closed form (a batched LAPACK call per
-    stage would cost more than the whole step)."""
-    if C.shape == (2, 2):
-        det = C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0]
-        return jnp.stack([C[1, 1] * b[0] - C[0, 1] * b[1], C[0, 0] * b[1] - C[1, 0] * b[0]]) / det
-    return jnp.linalg.solve(C, b)
+    """C⁻¹ b for the k×k capacitance matrix (nested lists of scalars, ``b`` a list of k); k = 2
+    in closed form (a batched LAPACK call per stage would cost more than the whole step)."""
+    if len(b) == 2:
+        det = C[0][0] * C[1][1] - C[0][1] * C[1][0]
+        return [(C[1][1] * b[0] - C[0][1] * b[1]) / det, (C[0][0] * b[1] - C[1][0] * b[0]) / det]
+    sol = jnp.linalg.solve(jnp.stack([jnp.stack(row) for row in C]), jnp.stack(b))
+    return [sol[i] for i in range(len(b))]
 
 
 def diffrax_solver(method: str):
