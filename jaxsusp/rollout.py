@@ -303,8 +303,9 @@ def _batched_as(tree, like):
 #: second chunk, 7 train scenarios (second and third calls, interleaved rounds): 8.9–9.8 s
 #: against 11.2–11.8 s with that search, and 10.4–12.0 s for the whole-batch repeat alone
 #: (the first chunk, whose time is mostly the Rosenbrock group's: 12.7–13.1 against
-#: 13.4–14.0 s); the metrics of all 1600 grid designs bit for bit the same.  In a diverse batch a member crosses in about 2 % of the intervals (24 rk4x1 grid
-#: designs); gathering up to 1/4 or 1/16 instead of 1/8 was no faster (9.3–9.7, 8.4–9.0 s).
+#: 13.4–14.0 s); the metrics of all 1600 grid designs bit for bit the same.  In a diverse
+#: batch a member crosses in about 2 % of the intervals (24 rk4x1 grid designs); gathering
+#: up to 1/4 or 1/16 instead of 1/8 was no faster (9.3–9.7, 8.4–9.0 s).
 #: On bench_sim's alike sets, which cross together, the crossing intervals are few.
 REPEAT_FRACTION = 8
 REPEAT_MIN = 8

@@ -175,11 +175,11 @@ def ros2_step(field, x, h, w0, w1, jac: LowRankJacobian | None = None):
     # a 40 × 40 grid on the 7 train scenarios (second and third calls): 192 of them (padded
     # to 256) in 2.9 s against 5.6–5.8 s with matrix products, 128 in 1.74–1.84 against
     # 2.59–2.72 s, 16 in 0.55 against 0.81 s.
-    x = _parts(x)
+    x = tuple(x)  # an array (6,) iterates into its components
     n, rows = len(x), jac.rows
 
     def f(y, w):
-        return _parts(field(y, w))
+        return tuple(field(y, w))
 
     f0, vjp = jax.vjp(lambda y: f(y, w0), x)
     # d_rᵀ = ∂f_r/∂x − A_r: one vector-Jacobian product per nonlinear row
@@ -198,11 +198,6 @@ def ros2_step(field, x, h, w0, w1, jac: LowRankJacobian | None = None):
     f1 = f(tuple(x[i] + h * k1[i] for i in range(n)), w1)
     k2 = solve([f1[i] - 2.0 * k1[i] for i in range(n)])
     return tuple(x[i] + h * (1.5 * k1[i] + 0.5 * k2[i]) for i in range(n))
-
-
-def _parts(x) -> tuple:
-    """A state as the tuple of its components: a tuple as it is, an array ``(6,)`` split."""
-    return tuple(x) if isinstance(x, (tuple, list)) else tuple(x[i] for i in range(x.shape[0]))
 
 
 def _dot(a, b):
