@@ -70,23 +70,47 @@ def _leaf_key(v) -> tuple:
     return (np.shape(v), str(dtype), type(sharding).__name__, str(spec))
 
 
+def _stored(fun, tree, leaves, statics: dict, name: str):
+    """The jitted call of ``fun``'s stored program for these arguments (memoised), or None
+    when the cache is off or the program does not export."""
+    where = cache_dir()
+    if where is None:
+        return None
+    key = hashlib.sha256(repr((
+        _source_digest(), name, sorted(statics.items()), str(tree), [_leaf_key(v) for v in leaves],
+        jax.device_count(), jax.default_backend(), bool(jax.config.jax_enable_x64),
+    )).encode()).hexdigest()
+    if key not in _memo:
+        _memo[key] = _load_or_export(fun, tree, leaves, statics, where / f"{name}-{key[:40]}.jaxexport")
+    return _memo[key]
+
+
 def call(fun, dynamic: dict, statics: dict, name: str) -> list:
     """``fun(**dynamic, **statics)``'s output leaves (a list), from a stored program if one
     matches; ``fun`` is jitted with ``statics`` static.  ``name`` names the stored files."""
-    where = cache_dir()
     leaves, tree = jax.tree_util.tree_flatten(dynamic)
-    run = None
-    if where is not None:
-        key = hashlib.sha256(repr((
-            _source_digest(), name, sorted(statics.items()), str(tree), [_leaf_key(v) for v in leaves],
-            jax.device_count(), jax.default_backend(), bool(jax.config.jax_enable_x64),
-        )).encode()).hexdigest()
-        if key not in _memo:
-            _memo[key] = _load_or_export(fun, tree, leaves, statics, where / f"{name}-{key[:40]}.jaxexport")
-        run = _memo[key]
+    run = _stored(fun, tree, leaves, statics, name)
     if run is None:  # off, or it did not export: the function as it is
         return jax.tree_util.tree_leaves(fun(**dynamic, **statics))
     return list(run(*leaves))
+
+
+def prepare(fun, dynamic: dict, statics: dict, name: str) -> None:
+    """Load and compile the program :func:`call` would run for arguments like ``dynamic``
+    (same shapes, dtypes and shardings; their values are not used) without running it, so
+    that the call later runs at once.  Why: a new process pays each program's load when it
+    first calls it (0.3–0.5 s for a simulation program, mostly XLA reading the compiled
+    executable); a caller that knows which programs it will need can load them while it
+    waits for something else.  Failures are ignored: the call would then load it itself."""
+    leaves, tree = jax.tree_util.tree_flatten(dynamic)
+    try:
+        run = _stored(fun, tree, leaves, statics, name)
+        if run is None:
+            fun.lower(**dynamic, **statics).compile()
+        else:
+            run.lower(*leaves).compile()
+    except Exception:  # noqa: BLE001 - only saves time
+        pass
 
 
 def _load_or_export(fun, tree, leaves, statics, path: Path):

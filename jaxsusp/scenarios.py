@@ -202,6 +202,15 @@ def simulate_scenarios(sset: ScenarioSet, K, eps=1.0, dt: float = DEFAULT_DT,
     return simulate_batch(plants, np.asarray(K, float), roads, durations, dt, paired=True, stiff=stiff, eps=eps)
 
 
+def prepare_scenarios(sset: ScenarioSet, sizes=(1,), dt: float = DEFAULT_DT, methods=("rk4", "ros2")) -> None:
+    """Load the programs :func:`simulate_scenarios` runs for up to ``sizes`` gain sets on
+    ``methods`` without running them (:func:`jaxsusp.simulate.prepare_batch`)."""
+    from .simulate import prepare_batch
+
+    plants, roads, durations = _stacked(sset)
+    prepare_batch(plants, roads, durations, dt, tuple(sizes), tuple(methods), paired=True)
+
+
 @functools.lru_cache(maxsize=8)
 def _stacked(sset: ScenarioSet):
     """(plants, roads, horizons [s]) of a set stacked along its scenario axis, built once per

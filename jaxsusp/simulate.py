@@ -3,19 +3,20 @@
 Both call the one engine, :func:`jaxsusp.rollout.rollout`, with the metrics observer.  This
 module is the host-side scheduler around it:
 
-* the solver per gain set: RK4 at ``dt / substeps``, the substep count from the closed-loop
-  spectra (:mod:`jaxsusp.stepsize`); gain sets that would need more than
-  :data:`RK4_SUBSTEP_LIMIT` RK4 substeps go to the fixed-step implicit
-  :class:`~jaxsusp.solvers.Rosenbrock` path, whose cost per member is bounded (a few times an
-  ordinary member's); those too stiff for :data:`~jaxsusp.stepsize.MAX_SUBSTEPS` take it
-  too, or diffrax's Kvaerno5 (``stiff="adaptive"``), or come back flagged
-  (``stiff="flag"``); :func:`solver_histogram` counts the members per path;
+* the solver per gain set (:mod:`jaxsusp.routes`): RK4 at ``dt / substeps``, the substep
+  count from the closed-loop spectra (:mod:`jaxsusp.stepsize`); gain sets that would need
+  more than :data:`~jaxsusp.routes.RK4_SUBSTEP_LIMIT` RK4 substeps go to the fixed-step
+  implicit :class:`~jaxsusp.solvers.Rosenbrock` path, whose cost per member is bounded (a few
+  times an ordinary member's); those too stiff for :data:`~jaxsusp.stepsize.MAX_SUBSTEPS`
+  take it too, or diffrax's Kvaerno5 (``stiff="adaptive"``), or come back flagged
+  (``stiff="flag"``); :func:`~jaxsusp.routes.solver_histogram` counts the members per path;
 * a batch is split into groups of equal substep count, each group one ``jit(vmap(rollout))``
   call, padded to a bucket size so that a genetic algorithm's varying group sizes reuse
   compiled code, cut into chunks, and sharded over the local devices (on a CPU, one XLA host
   device per core: see :func:`jaxsusp.configure`);
 * every group reads the road off one :class:`~jaxsusp.rollout.RoadTable` per road and
-  horizon, computed once and kept across calls (the road is the same for every member).
+  horizon, computed once and kept across calls (the road is the same for every member);
+* :func:`prepare_batch` loads the small groups' programs ahead, without running them.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from jaxtyping import Array, Float
 
 from . import programs
 from .config import require_x64
-from .controllers import Controller, FuzzyPDC, IdealForce
+from .controllers import Controller, FuzzyPDC
 from .errors import InputError
 from .metrics import (
     DEFAULT_DT, FLAG_NONFINITE, FLAG_TOO_STIFF, FLAG_UNSTABLE, Metrics, MetricsObserver,
@@ -42,48 +43,16 @@ from .metrics import (
 from .params import PlantParams
 from .roads import Road
 from .rollout import RoadTable, Trajectory, road_table, rollout
-from .solvers import RK4, Adaptive, Rosenbrock
-from .stepsize import LADDER, substeps_for
+from .routes import (ADAPTIVE, FLAGGED, REFINE, REFINE_BELOW, RK4_SUBSTEP_LIMIT, ROS2, ROSENBROCK_SUBSTEPS,
+                     batch_substeps, leading, route_of, solver_for, solver_histogram, substeps_of)
+from .solvers import RK4, Rosenbrock
+from .stepsize import LADDER
 
-__all__ = ["simulate", "simulate_batch", "substeps_of", "solver_histogram", "Trajectory"]
-
-#: RK4 substep counts above this go to the Rosenbrock path.  Measured (experiments/
-#: bench_sim.py, batches of 256 alike members, 5 s of road (25), 2 cores): per member, RK4 at
-#: 12 substeps costs 5.4× RK4 at 3 (the median design's count), at 24 about 11.5× (more than
-#: the 8× of its arithmetic): beyond 12, RK4 would break the bound of 10× the median member
-#: that a batch promises.
-RK4_SUBSTEP_LIMIT = 12
-#: ROS2 substeps per sample interval on the stiff path: 125 µs steps.  Measured against
-#: scipy (5 s of road (25)): RMS metrics within 2.3e-5…3.9e-5 for paper26/paper27 (RK4 gets
-#: 1e-9; ROS2 is second order: 16 substeps gave 6e-6…1e-5 at twice the cost, 13× an
-#: ordinary member), and within 2.5e-5 of Radau for a spool gain of −4e7 (1 s).
-ROSENBROCK_SUBSTEPS = 8
-#: RK4 sample intervals in which the spool displacement x6 changes sign are integrated again
-#: at this many times their substeps (:class:`~jaxsusp.solvers.RK4` ``refine``), decided for
-#: the whole batch.  Measured on road (25), 5 s, against scipy: a paper24-like set's RMS
-#: acceleration 1.21e-6 off at 3 substeps, 3.1e-7 with 2 (2.1e-7 with 4, 1.6e-7 with 8: the
-#: remainder is RK4's own); paper24 itself 1.0e-7 either way.
-REFINE = 2
-#: ... but only for RK4 counts below this: at 6 substeps and more the crossings' error is
-#: small without the repeat.  Measured against scipy (DOP853, rtol 1e-10), 5 s of road (25),
-#: 3 certified grid designs per count, RMS acceleration with the repeat | without: at 2–4
-#: substeps up to 1.0e-6 | 1.6e-6, at 6 up to 5.8e-9 | 1.7e-8, at 8 8.1e-10 | 2.4e-9, at 12
-#: 4.1e-9 | 3.5e-9.  A grid chunk of 800 diverse designs on the 7 train scenarios, whose
-#: members cross somewhere in almost every interval, paid the repeat nearly everywhere: its
-#: groups at 6, 8 and 12 substeps took 2.4, 3.7 and 4.5 s with it.
-REFINE_BELOW = 6
-
+__all__ = ["simulate", "simulate_batch", "prepare_batch", "substeps_of", "solver_histogram", "Trajectory"]
 
 @partial(jax.jit, static_argnames=("solver", "n_steps", "dt", "record"))
 def _run_one(p, ctrl, road, solver, n_steps, dt, record):
     return rollout(p, ctrl, road, solver, MetricsObserver(dt), n_steps, dt, record)
-
-
-def substeps_of(p: PlantParams, ctrl: Controller, dt: float) -> int:
-    """Substeps for one controller: 1 for the ideal-force baselines, else see ``substeps_for``."""
-    if isinstance(ctrl, IdealForce):
-        return 1
-    return int(substeps_for(p, np.asarray(ctrl.K)[None], dt)[0])
 
 
 def simulate(
@@ -108,53 +77,12 @@ def simulate(
     if sub < 0:
         return flagged_metrics((), FLAG_UNSTABLE), None
     explicit = substeps is not None and sub > 0
-    solver = RK4(sub) if explicit else _solver(int(_route(np.array([sub]), "implicit")[0]))
+    solver = RK4(sub) if explicit else solver_for(int(route_of(np.array([sub]), "implicit")[0]))
     if record:
         return _run_one(p, ctrl, road, solver, n, float(dt), True)
     leaves = programs.call(_run_one, dict(p=p, ctrl=ctrl, road=road),
                            dict(solver=solver, n_steps=n, dt=float(dt), record=False), "simulate_one")
     return Metrics(*leaves), None
-
-
-#: Route codes of :func:`_route`, beside RK4's substep count (> 0).
-_ROS2, _ADAPTIVE, _FLAGGED = -100, -200, -300
-
-
-def _route(sub: np.ndarray, stiff: str) -> np.ndarray:
-    """Per member: its RK4 substep count, or ``_ROS2``/``_ADAPTIVE``; ``_FLAGGED`` for the
-    unstable and non-finite (sub < 0).  ``stiff`` decides only for the members beyond
-    :data:`~jaxsusp.stepsize.MAX_SUBSTEPS` (sub = 0); those between
-    :data:`RK4_SUBSTEP_LIMIT` and it take ROS2 whatever ``stiff`` says, as RK4 integrated
-    them before, so that ``stiff="flag"`` flags no more members than it used to."""
-    code = {"implicit": _ROS2, "adaptive": _ADAPTIVE, "flag": _FLAGGED}[stiff]
-    return np.where(sub < 0, _FLAGGED, np.where(sub == 0, code, np.where(sub > RK4_SUBSTEP_LIMIT, _ROS2, sub)))
-
-
-def _solver(route: int, axes: tuple = ()):
-    if route == _ROS2:
-        return Rosenbrock(ROSENBROCK_SUBSTEPS)
-    if route == _ADAPTIVE:
-        return Adaptive()
-    return RK4(int(route), REFINE, axes, refine_below=REFINE_BELOW)
-
-
-def solver_histogram(p: PlantParams, K: Float[Array, "N 2 6"], dt: float = DEFAULT_DT,
-                     plant_batched: bool = False, stiff: str = "implicit") -> dict[str, int]:
-    """How :func:`simulate_batch` would integrate N gain sets: counts per path, e.g.
-    ``{"rk4x3": 4000, "rk4x12": 90, "ros2x8": 6, "unstable": 2}`` (``rk4xS``: RK4 with S
-    substeps per sample; ``ros2xS``: the stiff path; ``adaptive``: Kvaerno5; ``unstable``,
-    ``nonfinite``, ``too_stiff``: flagged, not integrated)."""
-    K = np.asarray(K, dtype=float)
-    sub = batch_substeps(p, K, dt, plant_batched)
-    route = _route(sub, stiff)
-    finite = np.all(np.isfinite(K), axis=(1, 2))
-    fixed = {_ROS2: f"ros2x{ROSENBROCK_SUBSTEPS}", _ADAPTIVE: "adaptive", _FLAGGED: "too_stiff"}
-    names = ["nonfinite" if not ok else "unstable" if s < 0 else fixed.get(int(r), f"rk4x{r}")
-             for ok, s, r in zip(finite, sub, route)]
-    keys, counts = np.unique(names, return_counts=True)
-    rk4 = sorted((int(k[4:]), str(k), int(c)) for k, c in zip(keys, counts) if k.startswith("rk4x"))
-    rest = [(str(k), int(c)) for k, c in zip(keys, counts) if not k.startswith("rk4x")]
-    return {k: c for _, k, c in rk4} | dict(rest)
 
 
 #: The smallest padded group.  Measured on the 7 train scenarios (paper24-like sets, 3
@@ -207,7 +135,7 @@ def _single(tree):
 def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batched,
                plant_batched, paired, n_observed=None, dtype="float64") -> Metrics:
     """vmap of :func:`rollout` over gains (and roads, plants), with the solver of
-    ``static_route`` (a :func:`_route` code); ``"rk4"`` or ``"ros2"``: that method with a
+    ``static_route`` (a :func:`route_of` code); ``"rk4"`` or ``"ros2"``: that method with a
     traced ``substeps``, so that a genetic algorithm's small groups with varying substep
     counts reuse one program per bucket size.  ``road``: a Road or its RoadTable.
     ``n_observed`` (paired only): samples observed per scenario ``(S,)``.  ``dtype``
@@ -226,7 +154,7 @@ def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batche
     elif static_route == "ros2":
         solver = Rosenbrock(substeps)
     else:
-        solver = _solver(static_route, axes)
+        solver = solver_for(static_route, axes)
 
     def one(p, K, eps, road, n_obs=None):
         return rollout(p, FuzzyPDC(K, eps), road, solver, observer, n_steps, dt, n_observed=n_obs)[0]
@@ -310,13 +238,8 @@ def _calls(route: np.ndarray) -> list[tuple[np.ndarray, int]]:
     :data:`CHUNK`.  (One call for the small RK4 groups together, each member at its own
     count under a vmapped loop bound, measured slower than a call per count: 9.6–10.0 s
     against 1.0–1.5 s for a search generation of 24 designs on the train set.)"""
-    return [(members[i:i + CHUNK], int(r)) for r in np.unique(route[route != _FLAGGED])
+    return [(members[i:i + CHUNK], int(r)) for r in np.unique(route[route != FLAGGED])
             for members in [np.flatnonzero(route == r)] for i in range(0, members.size, CHUNK)]
-
-
-def _leading(tree) -> int | None:
-    leaves = [np.shape(v) for v in jax.tree_util.tree_leaves(tree)]
-    return leaves[0][0] if leaves and len(leaves[0]) else None
 
 
 def simulate_batch(
@@ -365,42 +288,24 @@ def simulate_batch(
     if dtype not in DTYPES:
         raise InputError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
     eps = np.broadcast_to(np.asarray(eps, dtype=float), K.shape[:1])
-    durations = np.atleast_1d(np.asarray(duration, dtype=float))
-    if durations.ndim != 1 or (durations.size > 1 and not paired):
-        raise InputError("one duration per scenario needs paired=True (one number otherwise)")
-    horizons = np.array([check_horizon(float(d), dt) for d in durations])
-    n = int(horizons.max())
-    observed = None
-    if paired:
-        plant_batched = road_batched = True
-        if _leading(p) != _leading(road):
-            raise InputError(f"paired needs as many plants as roads, got {_leading(p)} and {_leading(road)}")
-        if durations.size not in (1, _leading(p)):
-            raise InputError(f"{durations.size} durations for {_leading(p)} scenarios")
-        observed = jnp.asarray(np.broadcast_to(horizons, (_leading(p),)))
+    n, observed = _horizon(p, road, duration, dt, paired)
+    plant_batched, road_batched = plant_batched or paired, road_batched or paired
     sub = batch_substeps(p, K, dt, plant_batched)
-    lead = (_leading(p),) if plant_batched else ()
-    lead += (_leading(road),) if road_batched and not paired else ()
-    route = _route(sub, stiff)
+    lead = (leading(p),) if plant_batched else ()
+    lead += (leading(road),) if road_batched and not paired else ()
+    route = route_of(sub, stiff)
     finite = np.all(np.isfinite(K), axis=(1, 2))
-    flags = np.select([~finite, sub < 0, route == _FLAGGED], [FLAG_NONFINITE, FLAG_UNSTABLE, FLAG_TOO_STIFF], 0)
+    flags = np.select([~finite, sub < 0, route == FLAGGED], [FLAG_NONFINITE, FLAG_UNSTABLE, FLAG_TOO_STIFF], 0)
     out = [np.array(v) for v in flagged_metrics(lead + (K.shape[0],), flags)]
     pending = []  # dispatch every call first (JAX runs them asynchronously), then collect
     calls = _calls(route)
-    table = _road_for(road, n, dt, road_batched) if any(r != _ADAPTIVE for _, r in calls) else road
+    table = _road_for(road, n, dt, road_batched) if any(r != ADAPTIVE for _, r in calls) else road
     for idx, r in calls:
         size = _bucket(idx.size, jax.local_device_count())
         padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
-        # Groups below STATIC_GROUP share one program per method with a traced substep count:
-        # no unrolling, and no compilation per count.
-        traced = r != _ADAPTIVE and size < STATIC_GROUP
-        static = ("ros2" if r == _ROS2 else "rk4") if traced else int(r)
-        steps = jnp.asarray(ROSENBROCK_SUBSTEPS if r == _ROS2 else max(r, 1))
-        m = programs.call(
-            _run_gains, dict(p=p, K=_shard(K[padded]), eps=_shard(eps[padded]), substeps=steps,
-                             road=road if r == _ADAPTIVE else table, n_observed=observed),
-            dict(n_steps=n, dt=float(dt), static_route=static, road_batched=road_batched,
-                 plant_batched=plant_batched, paired=paired, dtype=dtype), "simulate")
+        m = programs.call(_run_gains, *_group_args(p, K[padded], eps[padded], road if r == ADAPTIVE else table, r,
+                                                   n, dt, observed, road_batched, plant_batched, paired, dtype),
+                          "simulate")
         pending.append((idx, Metrics(*m)))
     for idx, m in pending:
         for field, arr in zip(out, m):
@@ -408,14 +313,54 @@ def simulate_batch(
     return Metrics(*out)
 
 
-def batch_substeps(p: PlantParams, K: np.ndarray, dt: float, plant_batched: bool = False) -> np.ndarray:
-    """Substeps per gain set ``(N,)`` over every plant of a stack: the stiffest plant sets the
-    step; unstable (−1) or too stiff (0) on any plant decides the member."""
-    # numpy leaves: the plant matrices are then built by numpy arithmetic, not by one JAX
-    # dispatch per scalar operation (0.17 s a search generation, 7 plants, before)
-    p = jax.tree_util.tree_map(np.asarray, p)
-    plants = ([jax.tree_util.tree_map(lambda v, i=i: v[i], p) for i in range(_leading(p))]
-              if plant_batched else [p])
-    per_plant = np.array([substeps_for(q, K, dt) for q in plants])
-    worst = per_plant.min(axis=0)
-    return np.where(worst <= 0, worst, per_plant.max(axis=0))
+def _horizon(p, road, duration, dt: float, paired: bool):
+    """(samples the batch runs, samples observed per scenario ``(S,)`` or None) of
+    :func:`simulate_batch`'s ``duration``; InputError for what does not fit."""
+    durations = np.atleast_1d(np.asarray(duration, dtype=float))
+    if durations.ndim != 1 or (durations.size > 1 and not paired):
+        raise InputError("one duration per scenario needs paired=True (one number otherwise)")
+    horizons = np.array([check_horizon(float(d), dt) for d in durations])
+    if not paired:
+        return int(horizons.max()), None
+    if leading(p) != leading(road):
+        raise InputError(f"paired needs as many plants as roads, got {leading(p)} and {leading(road)}")
+    if durations.size not in (1, leading(p)):
+        raise InputError(f"{durations.size} durations for {leading(p)} scenarios")
+    return int(horizons.max()), jnp.asarray(np.broadcast_to(horizons, (leading(p),)))
+
+
+def _group_args(p, K, eps, road, route: int, n: int, dt: float, observed, road_batched: bool,
+                plant_batched: bool, paired: bool, dtype: str) -> tuple[dict, dict]:
+    """(dynamic, static) arguments of :func:`_run_gains` for one padded group ``K``
+    ``(size, 2, 6)``, ``eps`` ``(size,)`` on ``route`` (a :func:`route_of` code)."""
+    # Groups below STATIC_GROUP share one program per method with a traced substep count:
+    # no unrolling, and no compilation per count.
+    traced = route != ADAPTIVE and K.shape[0] < STATIC_GROUP
+    static = ("ros2" if route == ROS2 else "rk4") if traced else int(route)
+    steps = jnp.asarray(ROSENBROCK_SUBSTEPS if route == ROS2 else max(route, 1))
+    return (dict(p=p, K=_shard(K), eps=_shard(eps), substeps=steps, road=road, n_observed=observed),
+            dict(n_steps=n, dt=float(dt), static_route=static, road_batched=road_batched,
+                 plant_batched=plant_batched, paired=paired, dtype=dtype))
+
+
+def prepare_batch(p: PlantParams, road: Road, duration: float | Float[Array, " S"] = 5.0, dt: float = DEFAULT_DT,
+                  sizes: tuple[int, ...] = (MIN_BUCKET,), methods: tuple[str, ...] = ("rk4", "ros2"),
+                  road_batched: bool = False, plant_batched: bool = False, paired: bool = False,
+                  dtype: str = "float64") -> None:
+    """Load, without running them, the programs :func:`simulate_batch` (same arguments) runs
+    for groups of up to ``sizes`` gain sets on ``methods`` (``"rk4"``, ``"ros2"``): the small
+    groups' programs, whose substep count is traced (sizes padded below
+    :data:`STATIC_GROUP`).  Also tabulates the road.  A search calls it while its solve
+    workers start (:func:`jaxsusp.programs.prepare`)."""
+    require_x64()
+    n, observed = _horizon(p, road, duration, dt, paired)
+    plant_batched, road_batched = plant_batched or paired, road_batched or paired
+    table = _road_for(road, n, dt, road_batched)
+    codes = {"rk4": 1, "ros2": ROS2}
+    for size in sorted({_bucket(int(s), jax.local_device_count()) for s in sizes}):
+        if size >= STATIC_GROUP:
+            continue
+        for method in methods:
+            args = _group_args(p, np.zeros((size, 2, 6)), np.ones(size), table, codes[method], n, dt, observed,
+                               road_batched, plant_batched, paired, dtype)
+            programs.prepare(_run_gains, *args, "simulate")

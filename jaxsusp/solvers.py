@@ -38,7 +38,7 @@ class RK4(eqx.Module):
     That is cheap because the crossings of similar gain sets cluster in time: 80 of 5000
     intervals for 256 bench sets.  With
     ``refine_below``, only a count of substeps below it repeats: at finer steps the crossings'
-    first-order error is already small (see ``jaxsusp.simulate.REFINE_BELOW``), and a batch of
+    first-order error is already small (see ``jaxsusp.routes.REFINE_BELOW``), and a batch of
     diverse gain sets, in which some member crosses in almost every interval, paid the repeat
     nearly everywhere.
     """

@@ -24,7 +24,7 @@ from .params import PlantParams
 
 #: Largest RK4 substep count the table returns; stiffer designs get 0 and go to the stiff
 #: path that ``simulate_batch(..., stiff=...)`` names (the scheduler already sends designs
-#: beyond ``jaxsusp.simulate.RK4_SUBSTEP_LIMIT`` to the fixed-step Rosenbrock path).
+#: beyond ``jaxsusp.routes.RK4_SUBSTEP_LIMIT`` to the fixed-step Rosenbrock path).
 MAX_SUBSTEPS = 128
 #: Fraction of the RK4 stability limit actually used.
 SAFETY = 0.8

@@ -1,6 +1,7 @@
 """Traced programs kept across processes (jaxsusp.programs): stored once, loaded after, the
 same results as the function itself."""
 
+import sys
 from functools import partial
 
 import jax
@@ -85,3 +86,56 @@ def test_simulation_from_stored_programs_is_the_same(store, plant, road):
         a, b, c = (np.asarray(getattr(m, name)) for m in (direct, stored, reloaded))
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
+
+
+@pytest.fixture
+def no_compiling(monkeypatch):
+    """After this fixture's ``arm()``, any XLA compilation (or compilation-cache read) in this
+    process raises: what was prepared must run without one."""
+    from jax._src import compiler
+
+    def arm():
+        def refuse(*a, **k):
+            raise AssertionError("compiled again")
+        monkeypatch.setattr(compiler, "compile_or_get_cached", refuse)
+
+    return arm
+
+
+@pytest.mark.parametrize("stored", [True, False])
+def test_a_prepared_program_runs_without_compiling(stored, monkeypatch, tmp_path, no_compiling):
+    monkeypatch.setenv(programs.ENV, str(tmp_path) if stored else "off")
+    monkeypatch.setattr(programs, "_memo", {})
+    x, y, zeros, longer = jnp.arange(4.0) + 0.5, jnp.asarray(3.0), jnp.zeros(4), jnp.zeros(5)
+    programs.prepare(_poly, dict(x=x, y=y), dict(power=4), "poly")
+    assert len(list(tmp_path.glob("poly-*.jaxexport"))) == (1 if stored else 0)
+    no_compiling()
+    out = programs.call(_poly, dict(x=zeros, y=y), dict(power=4), "poly")  # the values were not used
+    assert float(out[0]) == pytest.approx(3.0)
+    with pytest.raises(AssertionError, match="compiled again"):  # the premise: a new shape compiles
+        programs.call(_poly, dict(x=longer, y=y), dict(power=4), "poly")
+
+
+def test_prepare_never_raises(store):
+    @jax.jit
+    def broken(x):
+        raise ValueError("cannot trace")
+
+    assert programs.prepare(broken, dict(x=jnp.zeros(2)), {}, "broken") is None
+
+
+def test_prepared_simulation_programs_run_without_compiling_and_agree(plant, road, no_compiling):
+    """The small groups' programs that prepare_batch loads are those simulate_batch runs:
+    afterwards a batch of three sets (two substep counts, one padded group size) compiles
+    nothing, and its metrics are those of a process that did not prepare."""
+    from jaxsusp.simulate import prepare_batch, solver_histogram
+
+    K = np.stack([js.load_gains("paper24"), js.load_gains("paper26"), 1.05 * js.load_gains("paper24")])
+    assert len(solver_histogram(plant, K)) == 2
+    reference = js.simulate_batch(plant, K, road, duration=0.3)
+    sys.modules["jaxsusp.simulate"]._run_gains.clear_cache()  # as in a new process
+    prepare_batch(plant, road, 0.3, sizes=(3,), methods=("rk4",))
+    no_compiling()
+    again = js.simulate_batch(plant, K, road, duration=0.3)
+    for name in reference._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(again, name)), np.asarray(getattr(reference, name)))
