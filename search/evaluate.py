@@ -205,6 +205,38 @@ def solve_chunk_task(synth, points: np.ndarray, options: dict) -> list[dict]:
         return [dict(o) for o in synth.many(points, **options)]
 
 
+#: Where a worker's warm-up solves (ε, ρ_p): inside the search's and the paper's regions, so
+#: that both stages run.
+WARM_POINT = (0.5, 1e-4)
+
+
+def warm_task(synth, options: dict) -> None:
+    """Worker side, before its first task (:class:`SolvePool`'s ``warm_call``): one batch of
+    ``synth.many`` per local device at :data:`WARM_POINT`, so that the solve programs are
+    loaded for each device the backend deals batches to.  Why: a new worker's first
+    generation paid those loads (measured, the demo's search: 1.6 s for the first generation's
+    solves, 0.7 s for the second, when its first batch on the second device came, then 0.2 s)."""
+    if not callable(getattr(synth, "many", None)):
+        return
+    import jax
+
+    granule = synth.granule(options) if callable(getattr(synth, "granule", None)) else 1
+    opts = {k: v for k, v in options.items() if k != "delta"}
+    point = [*WARM_POINT, float(options.get("delta", math.nan))]
+    solve_chunk_task(synth, np.tile(point, (granule * jax.local_device_count(), 1)), opts)
+
+
+def prepare_simulation(setup: EvalSetup, population: int) -> None:
+    """Load the simulation programs a generation of up to ``population`` designs runs (RK4 at
+    every padded group size, the stiff path at the smallest) without running them: the search
+    calls it while its solve workers start, which this process would otherwise wait for."""
+    from jaxsusp.scenarios import prepare_scenarios
+
+    sset = setup.scenario_set()
+    prepare_scenarios(sset, range(1, population + 1), setup.dt, methods=("rk4",))
+    prepare_scenarios(sset, (1,), setup.dt, methods=("ros2",))
+
+
 def _record_from_solve(point, solved) -> dict:
     """A record of one point (ε, ρ_p, δ) from its solve result (a dict or a TaskFailure)."""
     eps, rho, delta = (float(v) for v in point)

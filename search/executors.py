@@ -21,7 +21,9 @@ kills its worker comes back as a :class:`TaskFailure` in its own slot:
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.forkserver
 import os
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Executor, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -62,10 +64,16 @@ def _forkserver():
     return ctx
 
 
-def _warm(module: str | None) -> int:
-    """Warm-up task: import ``module`` in the worker; returns the worker's pid."""
+def _warm(module: str | None, call: tuple | None = None) -> int:
+    """Warm-up task: import ``module`` in the worker, then run ``call`` = (fn, args) if given
+    (its failure is ignored: it only prepares the worker); returns the worker's pid."""
     if module:
         __import__(module)
+    if call is not None:
+        try:
+            call[0](*call[1])
+        except Exception:  # noqa: BLE001 - the first real task would meet it and say so
+            pass
     return os.getpid()
 
 
@@ -74,11 +82,15 @@ class SolvePool:
 
     ``kind``: ``"local"`` or ``"dask"``; ``workers``: local process count (default: the CPU
     count); ``scheduler``: dask scheduler address (required for dask); ``time_limit``: per-task
-    wall-clock limit [s]; ``warm_module``: module each worker imports before the first task.
+    wall-clock limit [s]; ``warm_module``: module each worker imports before the first task;
+    ``warm_call``: (fn, args), picklable, that each worker then runs (say, to load the programs
+    its tasks will run).  Starting returns at once: the warm-up runs while the caller goes on,
+    and :meth:`map` waits for it before its first task.
     """
 
     def __init__(self, kind: str = "local", workers: int | None = None, scheduler: str | None = None,
-                 time_limit: float = DEFAULT_TIME_LIMIT, warm_module: str | None = None):
+                 time_limit: float = DEFAULT_TIME_LIMIT, warm_module: str | None = None,
+                 warm_call: tuple | None = None):
         if kind not in EXECUTORS:
             raise InputError(f"unknown executor {kind!r}: use local or dask")
         if kind == "dask" and not scheduler:
@@ -89,7 +101,8 @@ class SolvePool:
             raise InputError(f"time limit must be > 0 s, got {time_limit}")
         self.kind, self.scheduler, self.time_limit = kind, scheduler, float(time_limit)
         self.workers = int(workers) if workers else len(os.sched_getaffinity(0))
-        self.warm_module = warm_module
+        self.warm_module, self.warm_call = warm_module, warm_call
+        self._warming: list = []
         self._client = None
         self._executor: Executor | None = None
         self.capacity = self.workers
@@ -104,15 +117,16 @@ class SolvePool:
 
     def _start(self) -> None:
         if self.kind == "local":
-            # The forkserver starts with the first worker (in the warm-up) and inherits this
-            # variable: search.orphan_guard, which it preloads, then ties it to this process.
+            ctx = _forkserver()
+            # The forkserver inherits this variable: search.orphan_guard, which it preloads,
+            # then ties it to this process.  ensure_running() only launches the server; the
+            # first worker's start waits for its preloads (in the warm-up's thread).
             os.environ[GUARD_VARIABLE] = "1"
             try:
-                self._executor = ProcessPoolExecutor(self.workers, mp_context=_forkserver(),
-                                                     initializer=die_with_parent)
-                self._warmup()
+                multiprocessing.forkserver.ensure_running()
             finally:
                 os.environ.pop(GUARD_VARIABLE, None)
+            self._executor = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=die_with_parent)
         else:
             from distributed import Client
 
@@ -122,16 +136,39 @@ class SolvePool:
                 raise InputError(f"cannot reach dask scheduler {self.scheduler}: {e}") from None
             self._executor = self._client.get_executor(pure=False)
             self.capacity = max(1, sum(self._client.nthreads().values()))
-            self._warmup()
+        self._warmup()
 
     def _warmup(self) -> None:
-        futs = [self._executor.submit(_warm, self.warm_module) for _ in range(self.capacity)]
-        done, _ = wait(futs, timeout=WARMUP_LIMIT)
-        for f in done:
-            f.result()
+        """Submit one warm-up task per worker from a thread, and return: starting a local
+        worker waits for the forkserver's preloads (1.9 s measured), which this process can
+        spend otherwise (the search loads its simulation programs meanwhile)."""
+        box: dict = {}
+
+        def submit():
+            try:
+                box["futures"] = [self._executor.submit(_warm, self.warm_module, self.warm_call)
+                                  for _ in range(self.capacity)]
+            except BaseException as e:  # noqa: BLE001 - raised by _await_warmup, in the caller
+                box["error"] = e
+
+        thread = threading.Thread(target=submit, name="SolvePool-warmup", daemon=True)
+        thread.start()
+        self._warming = [(thread, box)]
+
+    def _await_warmup(self) -> None:
+        """Wait for the warm-up (at most WARMUP_LIMIT); an import that failed raises."""
+        for thread, box in self._warming:
+            thread.join(WARMUP_LIMIT)
+            if "error" in box:
+                raise box["error"]
+            done, _ = wait(box.get("futures", []), timeout=WARMUP_LIMIT)
+            for f in done:
+                f.result()
+        self._warming = []
 
     def _kill_local(self) -> None:
         """Terminate the local pool's processes (a hung task cannot be cancelled otherwise)."""
+        self._join_warmup()
         ex = self._executor
         procs = list(getattr(ex, "_processes", {}) .values()) if ex is not None else []
         for p in procs:
@@ -144,8 +181,16 @@ class SolvePool:
     def _restart_local(self) -> None:
         self._kill_local()
         self._start()
+        self._await_warmup()  # the resubmitted tasks' time limits count from their start
+
+    def _join_warmup(self) -> None:
+        """Let the warm-up's thread finish submitting (a shut-down pool refuses it)."""
+        for thread, _ in self._warming:
+            thread.join(WARMUP_LIMIT)
+        self._warming = []
 
     def close(self) -> None:
+        self._join_warmup()
         if self.kind == "local":
             if self._executor is not None:
                 self._executor.shutdown(wait=True, cancel_futures=True)
@@ -157,6 +202,7 @@ class SolvePool:
     # -- work ----------------------------------------------------------------------------------
     def map(self, fn: Callable, items: Sequence[tuple], on_done: Callable[[int], None] | None = None) -> list:
         """``[fn(*item) or TaskFailure]`` for each item, in order.  ``fn`` must be picklable."""
+        self._await_warmup()
         results: list[Any] = [None] * len(items)
         pending = list(range(len(items)))[::-1]  # stack: pop() takes the lowest index
         isolate: list[int] = []  # suspects of a crash, to be re-run alone

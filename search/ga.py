@@ -34,7 +34,7 @@ from jaxsusp.errors import InputError
 
 from .checkpoint import load_checkpoint, records_table, save_checkpoint, write_csv
 from .evaluate import (OBJECTIVE_SETS, OK, Envelope, EvalSetup, check_synth_options, evaluate_points,
-                       new_run_options, objectives, synthesize)
+                       new_run_options, objectives, prepare_simulation, synthesize, warm_task)
 from .executors import DEFAULT_TIME_LIMIT, SolvePool
 
 EPS_BOUNDS = (0.01, 0.99)  #: default ε range of the GA
@@ -248,8 +248,11 @@ def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: Solve
         algo, records, gen = make_algorithm(cfg), [], 0
     own = pool is None
     if own and gen < cfg.generations:
-        pool = SolvePool(executor, workers, scheduler, cfg.time_limit, warm_module="jaxsusp.synthesis").__enter__()
+        pool = SolvePool(executor, workers, scheduler, cfg.time_limit, warm_module="jaxsusp.synthesis",
+                         warm_call=(warm_task, (synth, cfg.synth_options))).__enter__()
     try:
+        if gen < cfg.generations:  # while the workers start (see SolvePool)
+            prepare_simulation(cfg.setup(), cfg.population)
         if on_start is not None:
             on_start(cfg, gen)
         done_here = 0

@@ -359,3 +359,74 @@ def test_search_with_stiff_implicit_matches_radau(pool):
         assert flagged[i]["status"] == "invalid" and "stiff" in flagged[i]["reason"]
     for i in set(range(len(implicit))) - set(stiff):  # the others are the same either way
         assert implicit[i]["status"] == flagged[i]["status"]
+
+
+def wait_then_mark(folder: str, go: str) -> None:
+    """A warm-up call: wait (at most 20 s) for the file ``go``, then leave a file named after
+    this worker, saying whether ``go`` came."""
+    deadline = time.monotonic() + 20
+    while not os.path.exists(go) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    with open(os.path.join(folder, str(os.getpid())), "w") as f:
+        f.write("went" if os.path.exists(go) else "gave up")
+
+
+def fail_warm_call() -> None:
+    raise RuntimeError("a warm-up that fails")
+
+
+def pid_of(_):
+    return os.getpid()
+
+
+def test_pool_start_returns_before_its_warm_up_and_map_waits_for_it(tmp_path):
+    """Starting a local pool does not wait for the workers: the warm-up call waits for a file
+    this test writes only after the pool has started (a start that waited would see it give
+    up).  Each worker then runs the warm-up call once, before any task."""
+    go = str(tmp_path / "go")
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    with SolvePool("local", workers=2, time_limit=60, warm_call=(wait_then_mark, (str(marks), go))) as p:
+        open(go, "w").close()
+        pids = p.map(pid_of, [(i,) for i in range(6)])
+    assert {f.read_text() for f in marks.iterdir()} == {"went"}
+    assert {int(f.name) for f in marks.iterdir()} >= set(pids)
+
+
+def test_a_failing_warm_call_is_ignored_and_a_failing_import_raises():
+    with SolvePool("local", workers=1, time_limit=60, warm_call=(fail_warm_call, ())) as p:
+        assert p.map(square_of, [(3,)]) == [9]
+    with SolvePool("local", workers=1, time_limit=60, warm_module="no_such_module_here") as p:
+        with pytest.raises(ModuleNotFoundError):
+            p.map(square_of, [(3,)])
+
+
+def square_of(x):
+    return x * x
+
+
+class _Recorder:
+    """A synthesis with ``many`` whose batches are 3 points: records what it was asked."""
+
+    def __init__(self):
+        self.asked = []
+
+    def granule(self, options):
+        return 3
+
+    def many(self, points, **options):
+        self.asked.append((np.asarray(points), options))
+        return [{"outcome": "verified"} for _ in points]
+
+
+def test_warm_task_solves_one_batch_per_device_at_the_warm_point():
+    import jax
+
+    from search.evaluate import WARM_POINT, warm_task
+
+    synth = _Recorder()
+    warm_task(synth, {"backend": "jax", "delta": 0.3})
+    ((points, options),) = synth.asked
+    assert points.shape == (3 * jax.local_device_count(), 3)
+    np.testing.assert_array_equal(points, np.tile([*WARM_POINT, 0.3], (len(points), 1)))
+    assert options == {"backend": "jax"}
