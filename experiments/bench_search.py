@@ -121,9 +121,11 @@ def main() -> None:
                      "paths": _histogram(setup, ok)})
 
     ev.simulate_records = timed_sim
-    t_pool = time.perf_counter()
-    with SolvePool("local", args.workers, time_limit=cfg.time_limit, warm_module="jaxsusp.synthesis") as pool:
-        pool_start = time.perf_counter() - t_pool
+    # The pool of `jaxsusp search`: it starts in the background (each worker loading its LMI
+    # programs), so the run's time counts from its creation, as the search's own does.
+    t0 = time.perf_counter()
+    with SolvePool("local", args.workers, time_limit=cfg.time_limit, warm_module="jaxsusp.synthesis",
+                   warm_call=(ev.warm_task, (ev.synthesize, synth))) as pool:
         last = [time.perf_counter()]
 
         def progress(gen, records):
@@ -131,7 +133,6 @@ def main() -> None:
             gen_times.append(now - last[0])
             last[0] = now
 
-        t0 = time.perf_counter()
         res = run_search(cfg, None, pool=pool, progress=progress)
         total = time.perf_counter() - t0
     ev.simulate_records = real_sim
@@ -153,7 +154,6 @@ def main() -> None:
         "simulations_per_generation": sims,
         "max_rk4_substeps_vs_median": _substep_ratio(sims),
         "last_generation_member_costs": costs,
-        "pool_start_s": round(pool_start, 2),
         "mean_solve_s": round(sum(solve) / len(solve), 3) if solve else None,
         "workers": pool.workers,
         "ok": sum(r["status"] == "ok" for r in res.records),
@@ -172,7 +172,7 @@ def main() -> None:
           f"scenarios {args.scenarios}, synthesis {synth}")
     print(f"{n} evaluations in {out['seconds']} s: {out['evaluations_per_second']} evaluations/s, "
           f"{out['evaluations_per_second_after_first_generation']}/s after the first generation "
-          f"({out['first_generation_s']} s, the pool's start {out['pool_start_s']} s)")
+          f"(the first {out['first_generation_s']} s, with the pool's start)")
     print(f"simulation {out['simulation_s']} s (compilation {out['simulation_compile_s']} s), "
           f"mean solve {out['mean_solve_s']} s a design; costliest member of the last generation "
           f"{c.get('max_vs_median')}x the median; {out['ok']} ok; written {args.out}")
