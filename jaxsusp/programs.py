@@ -70,9 +70,8 @@ def _leaf_key(v) -> tuple:
     return (np.shape(v), str(dtype), type(sharding).__name__, str(spec))
 
 
-def _stored(fun, tree, leaves, statics: dict, name: str):
-    """The jitted call of ``fun``'s stored program for these arguments (memoised), or None
-    when the cache is off or the program does not export."""
+def _path(tree, leaves, statics: dict, name: str) -> Path | None:
+    """Where the program for these arguments is stored (None when the cache is off)."""
     where = cache_dir()
     if where is None:
         return None
@@ -80,9 +79,18 @@ def _stored(fun, tree, leaves, statics: dict, name: str):
         _source_digest(), name, sorted(statics.items()), str(tree), [_leaf_key(v) for v in leaves],
         jax.device_count(), jax.default_backend(), bool(jax.config.jax_enable_x64),
     )).encode()).hexdigest()
-    if key not in _memo:
-        _memo[key] = _load_or_export(fun, tree, leaves, statics, where / f"{name}-{key[:40]}.jaxexport")
-    return _memo[key]
+    return where / f"{name}-{key[:40]}.jaxexport"
+
+
+def _stored(fun, tree, leaves, statics: dict, name: str):
+    """The jitted call of ``fun``'s stored program for these arguments (memoised), or None
+    when the cache is off or the program does not export."""
+    path = _path(tree, leaves, statics, name)
+    if path is None:
+        return None
+    if path not in _memo:
+        _memo[path] = _load_or_export(fun, tree, leaves, statics, path)
+    return _memo[path]
 
 
 def call(fun, dynamic: dict, statics: dict, name: str) -> list:
@@ -95,22 +103,31 @@ def call(fun, dynamic: dict, statics: dict, name: str) -> list:
     return list(run(*leaves))
 
 
-def prepare(fun, dynamic: dict, statics: dict, name: str) -> None:
-    """Load and compile the program :func:`call` would run for arguments like ``dynamic``
-    (same shapes, dtypes and shardings; their values are not used) without running it, so
-    that the call later runs at once.  Why: a new process pays each program's load when it
-    first calls it (0.3–0.5 s for a simulation program, mostly XLA reading the compiled
-    executable); a caller that knows which programs it will need can load them while it
-    waits for something else.  Failures are ignored: the call would then load it itself."""
+def prepare(fun, dynamic: dict, statics: dict, name: str) -> bool:
+    """Load the program :func:`call` would run for arguments like ``dynamic`` (same shapes,
+    dtypes and shardings; their values are not used), if it is stored, and compile it
+    without running it, so that the call later runs at once; True if it did.
+
+    Why: a new process pays each program's load when it first calls it (0.3–0.5 s for a
+    simulation program, mostly XLA reading the compiled executable), which a caller that knows
+    what it will run can pay while it waits for something else.  A program not stored yet is
+    left to the call: compiling it ahead costs what the call would, and it competed with the
+    work it was meant to overlap (measured, the demo's search with empty caches: its four
+    simulation programs compiled in 35 s beside the solve workers' first compilations, which
+    then took 72 s instead of 49 s; alone, 18 s).  Failures are ignored: the call would then
+    load it itself."""
     leaves, tree = jax.tree_util.tree_flatten(dynamic)
     try:
+        path = _path(tree, leaves, statics, name)
+        if path is None or not path.is_file():
+            return False
         run = _stored(fun, tree, leaves, statics, name)
         if run is None:
-            fun.lower(**dynamic, **statics).compile()
-        else:
-            run.lower(*leaves).compile()
+            return False
+        run.lower(*leaves).compile()
+        return True
     except Exception:  # noqa: BLE001 - only saves time
-        pass
+        return False
 
 
 def _load_or_export(fun, tree, leaves, statics, path: Path):

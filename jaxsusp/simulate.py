@@ -347,11 +347,12 @@ def prepare_batch(p: PlantParams, road: Road, duration: float | Float[Array, " S
                   sizes: tuple[int, ...] = (MIN_BUCKET,), methods: tuple[str, ...] = ("rk4", "ros2"),
                   road_batched: bool = False, plant_batched: bool = False, paired: bool = False,
                   dtype: str = "float64") -> None:
-    """Load, without running them, the programs :func:`simulate_batch` (same arguments) runs
-    for groups of up to ``sizes`` gain sets on ``methods`` (``"rk4"``, ``"ros2"``): the small
-    groups' programs, whose substep count is traced (sizes padded below
-    :data:`STATIC_GROUP`).  Also tabulates the road.  A search calls it while its solve
-    workers start (:func:`jaxsusp.programs.prepare`)."""
+    """Load, without running them, the stored programs :func:`simulate_batch` (same
+    arguments) runs for groups of up to ``sizes`` gain sets on ``methods`` (``"rk4"``,
+    ``"ros2"``): the small groups' programs, whose substep count is traced (sizes padded
+    below :data:`STATIC_GROUP`); those not stored yet are left to their first call
+    (:func:`jaxsusp.programs.prepare`).  Also tabulates the road.  A search calls it while
+    its solve workers start."""
     require_x64()
     n, observed = _horizon(p, road, duration, dt, paired)
     plant_batched, road_batched = plant_batched or paired, road_batched or paired

@@ -212,24 +212,26 @@ WARM_POINT = (0.5, 1e-4)
 
 def warm_task(synth, options: dict) -> None:
     """Worker side, before its first task (:class:`SolvePool`'s ``warm_call``): one batch of
-    ``synth.many`` per local device at :data:`WARM_POINT`, so that the solve programs are
-    loaded for each device the backend deals batches to.  Why: a new worker's first
-    generation paid those loads (measured, the demo's search: 1.6 s for the first generation's
-    solves, 0.7 s for the second, when its first batch on the second device came, then 0.2 s)."""
+    ``synth.many`` at :data:`WARM_POINT`, so that the solve programs are loaded (measured, the
+    demo's search: a new worker's first generation took 1.6 s of solving, a steady one 0.2 s).
+    One batch, on the first device only: XLA compiles a program once per device, and with
+    empty caches a batch on each device made both workers compile twice at once (the demo's
+    search 86–89 s against 73–75 s); the second device's program then comes with the first
+    generation that reaches it (0.3–0.5 s with the caches filled)."""
     if not callable(getattr(synth, "many", None)):
         return
-    import jax
-
     granule = synth.granule(options) if callable(getattr(synth, "granule", None)) else 1
     opts = {k: v for k, v in options.items() if k != "delta"}
     point = [*WARM_POINT, float(options.get("delta", math.nan))]
-    solve_chunk_task(synth, np.tile(point, (granule * jax.local_device_count(), 1)), opts)
+    solve_chunk_task(synth, np.tile(point, (granule, 1)), opts)
 
 
 def prepare_simulation(setup: EvalSetup, population: int) -> None:
-    """Load the simulation programs a generation of up to ``population`` designs runs (RK4 at
-    every padded group size, the stiff path at the smallest) without running them: the search
-    calls it while its solve workers start, which this process would otherwise wait for."""
+    """Load the stored simulation programs a generation of up to ``population`` designs runs
+    (RK4 at every padded group size, the stiff path at the smallest) without running them: the
+    search calls it while its solve workers start, which this process would otherwise wait for.
+    Measured, the demo's search with the caches filled, three interleaved pairs: 14.3–15.0 s
+    against 15.4–16.0 s without this and the workers' warm-up (:func:`warm_task`)."""
     from jaxsusp.scenarios import prepare_scenarios
 
     sset = setup.scenario_set()

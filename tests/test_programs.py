@@ -1,7 +1,6 @@
 """Traced programs kept across processes (jaxsusp.programs): stored once, loaded after, the
 same results as the function itself."""
 
-import sys
 from functools import partial
 
 import jax
@@ -102,13 +101,15 @@ def no_compiling(monkeypatch):
     return arm
 
 
-@pytest.mark.parametrize("stored", [True, False])
-def test_a_prepared_program_runs_without_compiling(stored, monkeypatch, tmp_path, no_compiling):
-    monkeypatch.setenv(programs.ENV, str(tmp_path) if stored else "off")
-    monkeypatch.setattr(programs, "_memo", {})
+def test_a_prepared_program_runs_without_compiling(store, no_compiling):
+    """prepare() loads and compiles a stored program without running it; the call then
+    compiles nothing.  A program not stored yet is left to its call (nothing is written)."""
     x, y, zeros, longer = jnp.arange(4.0) + 0.5, jnp.asarray(3.0), jnp.zeros(4), jnp.zeros(5)
-    programs.prepare(_poly, dict(x=x, y=y), dict(power=4), "poly")
-    assert len(list(tmp_path.glob("poly-*.jaxexport"))) == (1 if stored else 0)
+    assert programs.prepare(_poly, dict(x=x, y=y), dict(power=4), "poly") is False
+    assert not list(store.glob("poly-*.jaxexport"))
+    programs.call(_poly, dict(x=x, y=y), dict(power=4), "poly")  # stored
+    programs._memo.clear()  # a new process
+    assert programs.prepare(_poly, dict(x=x, y=y), dict(power=4), "poly") is True
     no_compiling()
     out = programs.call(_poly, dict(x=zeros, y=y), dict(power=4), "poly")  # the values were not used
     assert float(out[0]) == pytest.approx(3.0)
@@ -116,24 +117,35 @@ def test_a_prepared_program_runs_without_compiling(stored, monkeypatch, tmp_path
         programs.call(_poly, dict(x=longer, y=y), dict(power=4), "poly")
 
 
+def test_prepare_does_nothing_with_the_cache_off(monkeypatch):
+    monkeypatch.setenv(programs.ENV, "off")
+    monkeypatch.setattr(programs, "_memo", {})
+    assert programs.prepare(_poly, dict(x=jnp.arange(3.0), y=jnp.asarray(1.0)), dict(power=2), "poly") is False
+    assert not programs._memo
+
+
 def test_prepare_never_raises(store):
+    """A stored file that does not load, of a function that does not trace: False, no error."""
     @jax.jit
     def broken(x):
         raise ValueError("cannot trace")
 
-    assert programs.prepare(broken, dict(x=jnp.zeros(2)), {}, "broken") is None
+    leaves, tree = jax.tree_util.tree_flatten(dict(x=jnp.zeros(2)))
+    programs._path(tree, leaves, {}, "broken").write_bytes(b"not a program")
+    assert programs.prepare(broken, dict(x=jnp.zeros(2)), {}, "broken") is False
 
 
-def test_prepared_simulation_programs_run_without_compiling_and_agree(plant, road, no_compiling):
+def test_prepared_simulation_programs_run_without_compiling_and_agree(store, plant, road, no_compiling):
     """The small groups' programs that prepare_batch loads are those simulate_batch runs:
-    afterwards a batch of three sets (two substep counts, one padded group size) compiles
-    nothing, and its metrics are those of a process that did not prepare."""
+    in a new process (the programs stored by an earlier one), a batch of three sets (two
+    substep counts, one padded group size) then compiles nothing, and its metrics are the
+    earlier process's."""
     from jaxsusp.simulate import prepare_batch, solver_histogram
 
     K = np.stack([js.load_gains("paper24"), js.load_gains("paper26"), 1.05 * js.load_gains("paper24")])
     assert len(solver_histogram(plant, K)) == 2
     reference = js.simulate_batch(plant, K, road, duration=0.3)
-    sys.modules["jaxsusp.simulate"]._run_gains.clear_cache()  # as in a new process
+    programs._memo.clear()  # a new process
     prepare_batch(plant, road, 0.3, sizes=(3,), methods=("rk4",))
     no_compiling()
     again = js.simulate_batch(plant, K, road, duration=0.3)

@@ -419,14 +419,11 @@ class _Recorder:
         return [{"outcome": "verified"} for _ in points]
 
 
-def test_warm_task_solves_one_batch_per_device_at_the_warm_point():
-    import jax
-
+def test_warm_task_solves_one_batch_at_the_warm_point():
     from search.evaluate import WARM_POINT, warm_task
 
     synth = _Recorder()
     warm_task(synth, {"backend": "jax", "delta": 0.3})
     ((points, options),) = synth.asked
-    assert points.shape == (3 * jax.local_device_count(), 3)
-    np.testing.assert_array_equal(points, np.tile([*WARM_POINT, 0.3], (len(points), 1)))
+    np.testing.assert_array_equal(points, np.tile([*WARM_POINT, 0.3], (3, 1)))
     assert options == {"backend": "jax"}
