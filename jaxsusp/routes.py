@@ -106,5 +106,6 @@ def batch_substeps(p: PlantParams, K: np.ndarray, dt: float, plant_batched: bool
 
 
 def leading(tree) -> int | None:
+    """The leading axis' length of ``tree``'s first leaf (a stack's size); None for scalars."""
     leaves = [np.shape(v) for v in jax.tree_util.tree_leaves(tree)]
     return leaves[0][0] if leaves and len(leaves[0]) else None

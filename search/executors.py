@@ -157,14 +157,14 @@ class SolvePool:
 
     def _await_warmup(self) -> None:
         """Wait for the warm-up (at most WARMUP_LIMIT); an import that failed raises."""
-        for thread, box in self._warming:
+        warming, self._warming = self._warming, []
+        for thread, box in warming:
             thread.join(WARMUP_LIMIT)
             if "error" in box:
                 raise box["error"]
             done, _ = wait(box.get("futures", []), timeout=WARMUP_LIMIT)
             for f in done:
                 f.result()
-        self._warming = []
 
     def _kill_local(self) -> None:
         """Terminate the local pool's processes (a hung task cannot be cancelled otherwise)."""
