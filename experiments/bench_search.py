@@ -31,8 +31,7 @@ import search.evaluate as ev  # noqa: E402
 from jaxsusp.io import nan_to_none, write_json  # noqa: E402
 from jaxsusp.scenarios import _stacked  # noqa: E402
 from jaxsusp.simulate import solver_histogram  # noqa: E402
-from search.executors import SolvePool  # noqa: E402
-from search.ga import SearchConfig, run_search  # noqa: E402
+from search.ga import SearchConfig, run_search, search_pool  # noqa: E402
 
 
 def _histogram(setup, K) -> dict:
@@ -124,8 +123,7 @@ def main() -> None:
     # The pool of `jaxsusp search`: it starts in the background (each worker loading its LMI
     # programs), so the run's time counts from its creation, as the search's own does.
     t0 = time.perf_counter()
-    with SolvePool("local", args.workers, time_limit=cfg.time_limit, warm_module="jaxsusp.synthesis",
-                   warm_call=(ev.warm_task, (ev.synthesize, synth))) as pool:
+    with search_pool(cfg, workers=args.workers) as pool:
         last = [time.perf_counter()]
 
         def progress(gen, records):

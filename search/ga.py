@@ -212,6 +212,14 @@ def _state(cfg, algo, records, gen) -> dict:
     return {"config": asdict(cfg), "algorithm": algorithm_state(algo), "records": records, "generation": gen}
 
 
+def search_pool(cfg: SearchConfig, synth=synthesize, executor: str = "local", workers: int | None = None,
+                scheduler: str | None = None) -> SolvePool:
+    """The pool a search solves on (not started): each worker imports the synthesis and loads
+    its solve programs (:func:`search.evaluate.warm_task`) before its first task."""
+    return SolvePool(executor, workers, scheduler, cfg.time_limit, warm_module="jaxsusp.synthesis",
+                     warm_call=(warm_task, (synth, cfg.synth_options)))
+
+
 def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: SolvePool | None = None,
                synth=synthesize, resume: bool = False, progress=None, stop_after: int | None = None,
                executor: str = "local", scheduler: str | None = None, workers: int | None = None,
@@ -248,8 +256,7 @@ def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: Solve
         algo, records, gen = make_algorithm(cfg), [], 0
     own = pool is None
     if own and gen < cfg.generations:
-        pool = SolvePool(executor, workers, scheduler, cfg.time_limit, warm_module="jaxsusp.synthesis",
-                         warm_call=(warm_task, (synth, cfg.synth_options))).__enter__()
+        pool = search_pool(cfg, synth, executor, workers, scheduler).__enter__()
     try:
         if gen < cfg.generations:  # while the workers start (see SolvePool)
             prepare_simulation(cfg.setup(), cfg.population)
