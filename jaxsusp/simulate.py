@@ -354,10 +354,12 @@ def prepare_batch(p: PlantParams, road: Road, duration: float | Float[Array, " S
     (:func:`jaxsusp.programs.prepare`).  Also tabulates the road.  A search calls it while
     its solve workers start."""
     require_x64()
+    codes = {"rk4": 1, "ros2": ROS2}
+    if not set(methods) <= set(codes):
+        raise InputError(f"methods must be among {', '.join(codes)}, got {', '.join(map(str, methods))}")
     n, observed = _horizon(p, road, duration, dt, paired)
     plant_batched, road_batched = plant_batched or paired, road_batched or paired
     table = _road_for(road, n, dt, road_batched)
-    codes = {"rk4": 1, "ros2": ROS2}
     for size in sorted({_bucket(int(s), jax.local_device_count()) for s in sizes}):
         if size >= STATIC_GROUP:
             continue

@@ -151,3 +151,11 @@ def test_prepared_simulation_programs_run_without_compiling_and_agree(store, pla
     again = js.simulate_batch(plant, K, road, duration=0.3)
     for name in reference._fields:
         np.testing.assert_array_equal(np.asarray(getattr(again, name)), np.asarray(getattr(reference, name)))
+
+
+def test_prepare_batch_names_an_unknown_method(plant, road):
+    from jaxsusp.errors import InputError
+    from jaxsusp.simulate import prepare_batch
+
+    with pytest.raises(InputError, match="methods must be among rk4, ros2"):
+        prepare_batch(plant, road, 0.3, methods=("rk4", "euler"))
