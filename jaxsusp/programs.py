@@ -82,10 +82,9 @@ def _path(tree, leaves, statics: dict, name: str) -> Path | None:
     return where / f"{name}-{key[:40]}.jaxexport"
 
 
-def _stored(fun, tree, leaves, statics: dict, name: str):
-    """The jitted call of ``fun``'s stored program for these arguments (memoised), or None
-    when the cache is off or the program does not export."""
-    path = _path(tree, leaves, statics, name)
+def _stored(fun, tree, leaves, statics: dict, path: Path | None):
+    """The jitted call of ``fun``'s program stored at ``path`` (memoised), or None when the
+    cache is off (no path) or the program does not export."""
     if path is None:
         return None
     if path not in _memo:
@@ -97,7 +96,7 @@ def call(fun, dynamic: dict, statics: dict, name: str) -> list:
     """``fun(**dynamic, **statics)``'s output leaves (a list), from a stored program if one
     matches; ``fun`` is jitted with ``statics`` static.  ``name`` names the stored files."""
     leaves, tree = jax.tree_util.tree_flatten(dynamic)
-    run = _stored(fun, tree, leaves, statics, name)
+    run = _stored(fun, tree, leaves, statics, _path(tree, leaves, statics, name))
     if run is None:  # off, or it did not export: the function as it is
         return jax.tree_util.tree_leaves(fun(**dynamic, **statics))
     return list(run(*leaves))
@@ -113,15 +112,15 @@ def prepare(fun, dynamic: dict, statics: dict, name: str) -> bool:
     what it will run can pay while it waits for something else.  A program not stored yet is
     left to the call: compiling it ahead costs what the call would, and it competed with the
     work it was meant to overlap (measured, the demo's search with empty caches: its four
-    simulation programs compiled in 35 s beside the solve workers' first compilations, which
-    then took 72 s instead of 49 s; alone, 18 s).  Failures are ignored: the call would then
+    simulation programs compiled in 35 s beside the solve workers' first compilations (alone,
+    18 s), and the workers were ready after 72 s instead of 51 s).  Failures are ignored: the call would then
     load it itself."""
     leaves, tree = jax.tree_util.tree_flatten(dynamic)
     try:
         path = _path(tree, leaves, statics, name)
         if path is None or not path.is_file():
             return False
-        run = _stored(fun, tree, leaves, statics, name)
+        run = _stored(fun, tree, leaves, statics, path)
         if run is None:
             return False
         run.lower(*leaves).compile()
