@@ -25,6 +25,7 @@ from jaxtyping import Array, Float
 from .errors import InputError
 from .model import membership, nonlinearity
 from .params import PlantParams
+from .terms import scalar_dot
 
 
 class Controller(eqx.Module):
@@ -85,15 +86,10 @@ class FuzzyPDC(ValveController):
     def voltage(self, p: PlantParams, x: Float[Array, "6"]) -> Float[Array, ""]:
         """u = (h1·K1 + h2·K2)·x [V]; ``x`` an array ``(6,)`` or a tuple of its components.
 
-        The row product is a sum of scalar products, not ``@``: under ``jax.vmap`` a product
-        is a batched dot that XLA on a CPU runs as its own kernel, fused with nothing (see
-        :func:`jaxsusp.dynamics.field_components`)."""
+        The row product is a sum of scalar products, not ``@`` (:mod:`jaxsusp.terms`)."""
         h1 = membership(p, nonlinearity(p, x[4], x[5]))
         h2 = 1.0 - h1
-        u = (h1 * self.K[0][0] + h2 * self.K[1][0]) * x[0]
-        for j in range(1, 6):
-            u = u + (h1 * self.K[0][j] + h2 * self.K[1][j]) * x[j]
-        return u
+        return scalar_dot([h1 * self.K[0][j] + h2 * self.K[1][j] for j in range(6)], x)
 
     def __repr__(self) -> str:
         K = np.asarray(self.K)

@@ -24,6 +24,7 @@ from .model import (
 )
 from .params import PlantParams, static_tyre_load
 from .roads import Road, road_input
+from .terms import scalar_dot, term_sum
 
 
 class PlantMatrices(NamedTuple):
@@ -84,15 +85,12 @@ def _affine(m: PlantMatrices, x: tuple, w, u=None) -> list:
     cols, w_rows, u_rows, _ = _structure()
     rows = []
     for i in range(N_STATES):
-        terms = [m.A0[i, j] * x[j] for j in cols[i]]
-        acc = terms[0] if terms else 0.0 * x[0]
-        for t in terms[1:]:
-            acc = acc + t
+        terms = [m.A0[i, j] * x[j] for j in cols[i]] or [0.0 * x[0]]
         if i in w_rows:
-            acc = acc + m.b1[i] * w
+            terms.append(m.b1[i] * w)
         if u is not None and i in u_rows:
-            acc = acc + m.b2[i] * u
-        rows.append(acc)
+            terms.append(m.b2[i] * u)
+        rows.append(term_sum(terms))
     return rows
 
 
@@ -214,7 +212,4 @@ def _output(m: PlantMatrices, x: tuple):
     """C·x [m/s²] as a sum over the structurally nonzero entries of C: no batched dot (see
     :func:`_affine`)."""
     cols = _structure()[3]
-    acc = m.c[cols[0]] * x[cols[0]]
-    for j in cols[1:]:
-        acc = acc + m.c[j] * x[j]
-    return acc
+    return scalar_dot([m.c[j] for j in cols], [x[j] for j in cols])

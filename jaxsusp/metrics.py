@@ -20,6 +20,7 @@ import numpy as np
 from .comfort import WkFilter, wk_discrete
 from .dynamics import Sample
 from .errors import InputError
+from .terms import term_sum
 
 DEFAULT_DT = 1e-3  #: sample interval of metrics and trajectories [s]
 
@@ -229,10 +230,7 @@ def _wk_step(state, a_k, filt: WkFilter):
     Ad, Bd, Cd, Dd = (np.asarray(m) for m in filt)
 
     def row(coef, extra):
-        acc = extra
-        for j in np.flatnonzero(coef):
-            acc = acc + float(coef[j]) * state[j]
-        return acc
+        return term_sum([extra] + [float(coef[j]) * state[j] for j in np.flatnonzero(coef)])
 
     y = row(Cd, float(Dd) * a_k)
     return jnp.stack([row(Ad[i], float(Bd[i]) * a_k) for i in range(Ad.shape[0])]), y

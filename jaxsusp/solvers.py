@@ -20,6 +20,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .terms import scalar_dot
+
 
 class RK4(eqx.Module):
     """Fixed-step RK4 at h = dt / ``substeps``; ``refine`` > 0: a sample interval in which the
@@ -186,26 +188,18 @@ def ros2_step(field, x, h, w0, w1, jac: LowRankJacobian | None = None):
     Vt = [tuple(g - jac.A[r, j] for j, g in enumerate(vjp(tuple(
         jnp.ones_like(v) if i == r else jnp.zeros_like(v) for i, v in enumerate(f0)))[0]))
         for r in rows]
-    C = [[(1.0 if a == b else 0.0) - _dot(Vt[a], [jac.Z[j, b] for j in range(n)]) for b in range(len(rows))]
+    C = [[(1.0 if a == b else 0.0) - scalar_dot(Vt[a], [jac.Z[j, b] for j in range(n)]) for b in range(len(rows))]
          for a in range(len(rows))]  # the capacitance I − Vᵀ·Minv·U, (k, k)
 
     def solve(r):
-        y = [_dot([jac.Minv[i, j] for j in range(n)], r) for i in range(n)]
-        s = _solve_small(C, [_dot(v, y) for v in Vt])
-        return [y[i] + _dot([jac.Z[i, b] for b in range(len(rows))], s) for i in range(n)]
+        y = [scalar_dot([jac.Minv[i, j] for j in range(n)], r) for i in range(n)]
+        s = _solve_small(C, [scalar_dot(v, y) for v in Vt])
+        return [y[i] + scalar_dot([jac.Z[i, b] for b in range(len(rows))], s) for i in range(n)]
 
     k1 = solve(f0)
     f1 = f(tuple(x[i] + h * k1[i] for i in range(n)), w1)
     k2 = solve([f1[i] - 2.0 * k1[i] for i in range(n)])
     return tuple(x[i] + h * (1.5 * k1[i] + 0.5 * k2[i]) for i in range(n))
-
-
-def _dot(a, b):
-    """Σ a_i·b_i over two sequences of scalars (or of arrays alike), term by term."""
-    acc = a[0] * b[0]
-    for u, v in zip(a[1:], b[1:]):
-        acc = acc + u * v
-    return acc
 
 
 def _solve_small(C, b):
