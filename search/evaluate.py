@@ -216,9 +216,8 @@ def warm_task(synth, options: dict) -> None:
     demo's search: a new worker's first generation took 1.6 s of solving, a steady one 0.2 s).
     One batch, on the first device only: XLA compiles a program once per device, and with
     empty caches a batch on each device made both workers compile twice at once (the demo's
-    search 86–89 s against 73–75 s); the second device's program then comes with the first
-    generation that reaches it (without a warm-up, the second generation's solves took
-    0.70–0.77 s against 0.2 s for a steady one, with the caches filled)."""
+    search 86–89 s against 73–75 s).  The search's workers have one device each
+    (:func:`search.ga.search_pool`)."""
     if not callable(getattr(synth, "many", None)):
         return
     granule = synth.granule(options) if callable(getattr(synth, "granule", None)) else 1

@@ -39,6 +39,7 @@ DEFAULT_TIME_LIMIT = 120.0
 #: Time allowed for a worker to start and import its modules (warm-up task) [s].
 WARMUP_LIMIT = 300.0
 EXECUTORS = ("local", "dask")
+DEVICE_FLAG = "--xla_force_host_platform_device_count"
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,17 @@ def _forkserver():
     return ctx
 
 
+def _init_worker(host_devices: int | None) -> None:
+    """A local worker's start: tie it to this process (:func:`die_with_parent`) and, if
+    ``host_devices`` is given, set its XLA host device count before its JAX backend starts
+    (the forkserver imports JAX but starts no backend)."""
+    die_with_parent()
+    if host_devices:
+        flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(DEVICE_FLAG + "=")]
+        os.environ["XLA_FLAGS"] = " ".join(flags + [f"{DEVICE_FLAG}={int(host_devices)}"])
+        os.environ["JAXSUSP_HOST_DEVICES"] = str(int(host_devices))
+
+
 def _warm(module: str | None, call: tuple | None = None) -> int:
     """Warm-up task: import ``module`` in the worker, then run ``call`` = (fn, args) if given
     (its failure is ignored: it only prepares the worker); returns the worker's pid."""
@@ -84,13 +96,14 @@ class SolvePool:
     count); ``scheduler``: dask scheduler address (required for dask); ``time_limit``: per-task
     wall-clock limit [s]; ``warm_module``: module each worker imports before the first task;
     ``warm_call``: (fn, args), picklable, that each worker then runs (say, to load the programs
-    its tasks will run).  Starting returns at once: the warm-up runs while the caller goes on,
-    and :meth:`map` waits for it before its first task.
+    its tasks will run); ``worker_devices``: XLA host devices in each local worker (None: as
+    many as this process has).  Starting returns at once: the warm-up runs while the caller
+    goes on, and :meth:`map` waits for it before its first task.
     """
 
     def __init__(self, kind: str = "local", workers: int | None = None, scheduler: str | None = None,
                  time_limit: float = DEFAULT_TIME_LIMIT, warm_module: str | None = None,
-                 warm_call: tuple | None = None):
+                 warm_call: tuple | None = None, worker_devices: int | None = None):
         if kind not in EXECUTORS:
             raise InputError(f"unknown executor {kind!r}: use local or dask")
         if kind == "dask" and not scheduler:
@@ -101,7 +114,10 @@ class SolvePool:
             raise InputError(f"time limit must be > 0 s, got {time_limit}")
         self.kind, self.scheduler, self.time_limit = kind, scheduler, float(time_limit)
         self.workers = int(workers) if workers else len(os.sched_getaffinity(0))
+        if worker_devices is not None and (isinstance(worker_devices, bool) or int(worker_devices) < 1):
+            raise InputError(f"worker_devices must be >= 1, got {worker_devices}")
         self.warm_module, self.warm_call = warm_module, warm_call
+        self.worker_devices = None if worker_devices is None else int(worker_devices)
         self._warming: list = []
         self._client = None
         self._executor: Executor | None = None
@@ -126,7 +142,8 @@ class SolvePool:
                 multiprocessing.forkserver.ensure_running()
             finally:
                 os.environ.pop(GUARD_VARIABLE, None)
-            self._executor = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=die_with_parent)
+            self._executor = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker,
+                                                 initargs=(self.worker_devices,))
         else:
             from distributed import Client
 

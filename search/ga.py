@@ -215,9 +215,15 @@ def _state(cfg, algo, records, gen) -> dict:
 def search_pool(cfg: SearchConfig, synth=synthesize, executor: str = "local", workers: int | None = None,
                 scheduler: str | None = None) -> SolvePool:
     """The pool a search solves on (not started): each worker imports the synthesis and loads
-    its solve programs (:func:`search.evaluate.warm_task`) before its first task."""
+    its solve programs (:func:`search.evaluate.warm_task`) before its first task.
+
+    One XLA host device per local worker: XLA keys a CPU executable by its device, so a worker
+    with two compiled each LMI program twice when the caches were empty, and both workers did
+    so at once.  Measured, the demo's search from empty caches, two interleaved pairs: 74.8 and
+    91.2 s against 100.3 and 114.5 s with two devices a worker; caches filled, four pairs:
+    14.2–17.1 s against 14.1–16.7 s (the same within the machine's noise)."""
     return SolvePool(executor, workers, scheduler, cfg.time_limit, warm_module="jaxsusp.synthesis",
-                     warm_call=(warm_task, (synth, cfg.synth_options)))
+                     warm_call=(warm_task, (synth, cfg.synth_options)), worker_devices=1)
 
 
 def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: SolvePool | None = None,

@@ -427,3 +427,26 @@ def test_warm_task_solves_one_batch_at_the_warm_point():
     ((points, options),) = synth.asked
     np.testing.assert_array_equal(points, np.tile([*WARM_POINT, 0.3], (3, 1)))
     assert options == {"backend": "jax"}
+
+
+def device_count_of(_):
+    """The JAX device count of the worker this runs in (jaxsusp's configuration applied)."""
+    import jaxsusp
+
+    jaxsusp.configure()
+    import jax
+
+    return jax.local_device_count()
+
+
+@pytest.mark.parametrize("devices", [1, 2])
+def test_worker_devices_sets_each_workers_host_devices(devices):
+    """Each local worker starts its JAX backend with the host device count asked for, whatever
+    this process has; the search's pool asks for one (one compilation per LMI program)."""
+    with SolvePool("local", workers=1, time_limit=120, worker_devices=devices) as p:
+        assert p.map(device_count_of, [(0,), (1,)]) == [devices, devices]
+    from search.ga import search_pool
+
+    assert search_pool(SearchConfig()).worker_devices == 1
+    with pytest.raises(InputError):
+        SolvePool("local", worker_devices=0)
