@@ -36,7 +36,8 @@ import warnings
 
 from .errors import ConfigurationError
 
-_FLAG = "--xla_force_host_platform_device_count"
+#: The XLA flag that sets the CPU host device count.
+HOST_DEVICE_FLAG = "--xla_force_host_platform_device_count"
 #: XLA's tuning flags.  ``--xla_cpu_prefer_vector_width``: code for 512-bit vectors where the
 #: CPU has them (a preference: narrower CPUs keep theirs).  Measured on this AVX-512 machine,
 #: 5 s road, paper24 ± 5 %, two pairs each: 4096 gain sets 3999 and 3856 against 3860 and
@@ -100,8 +101,8 @@ def configure(x64: bool = True, host_devices: int | None = None,
         raise ConfigurationError(f"host devices must be an integer >= 1, got {n!r}")
     flags = os.environ.get("XLA_FLAGS", "")
     if not _backend_started():
-        if _FLAG not in flags:
-            flags = f"{flags} {_FLAG}={n}".strip()
+        if HOST_DEVICE_FLAG not in flags:
+            flags = f"{flags} {HOST_DEVICE_FLAG}={n}".strip()
         for flag, value in _TUNING.items():
             if flag not in flags:  # a user's own choice stays
                 flags = f"{flags} {flag}={value}"

@@ -30,6 +30,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
+from jaxsusp.config import HOST_DEVICE_FLAG
 from jaxsusp.errors import InputError
 
 from .orphan_guard import GUARD_VARIABLE, die_with_parent
@@ -39,7 +40,6 @@ DEFAULT_TIME_LIMIT = 120.0
 #: Time allowed for a worker to start and import its modules (warm-up task) [s].
 WARMUP_LIMIT = 300.0
 EXECUTORS = ("local", "dask")
-DEVICE_FLAG = "--xla_force_host_platform_device_count"
 
 
 @dataclass(frozen=True)
@@ -71,8 +71,8 @@ def _init_worker(host_devices: int | None) -> None:
     (the forkserver imports JAX but starts no backend)."""
     die_with_parent()
     if host_devices:
-        flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(DEVICE_FLAG + "=")]
-        os.environ["XLA_FLAGS"] = " ".join(flags + [f"{DEVICE_FLAG}={int(host_devices)}"])
+        flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(HOST_DEVICE_FLAG + "=")]
+        os.environ["XLA_FLAGS"] = " ".join(flags + [f"{HOST_DEVICE_FLAG}={int(host_devices)}"])
         os.environ["JAXSUSP_HOST_DEVICES"] = str(int(host_devices))
 
 
