@@ -291,7 +291,7 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
     from jaxsusp.io import nan_to_none
 
     from .checkpoint import GRID_CHECKPOINT, load_grid_checkpoint, save_grid_checkpoint
-    from .evaluate import Envelope, EvalSetup
+    from .evaluate import WORKER_DEVICES, Envelope, EvalSetup
     from .executors import SolvePool
     from .grid import grid_axes, plot_grid, read_pareto_csv, run_grid
 
@@ -324,7 +324,7 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
         save_grid_checkpoint(out, cfg, done)
         bar = _progress_bar(len(eps) * len(log_rho), len(done), "grid")
         with SolvePool(args.executor, args.workers, args.scheduler, time_limit,
-                       warm_module="jaxsusp.synthesis") as pool:
+                       warm_module="jaxsusp.synthesis", worker_devices=WORKER_DEVICES) as pool:
             records = run_grid(eps, log_rho, pool, setup, out / "grid.csv", options=options,
                                on_solved=lambda *a: bar.update(1), done=done, chunk=args.chunk,
                                on_chunk=lambda recs: save_grid_checkpoint(out, cfg, recs))

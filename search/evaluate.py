@@ -208,6 +208,14 @@ def solve_chunk_task(synth, points: np.ndarray, options: dict) -> list[dict]:
 #: Where a worker's warm-up solves (ε, ρ_p): inside the search's and the paper's regions, so
 #: that both stages run.
 WARM_POINT = (0.5, 1e-4)
+#: XLA host devices in each solve worker (the search's and the grid's pools).  XLA keys a
+#: compiled CPU program by its device, so a worker with two compiled each LMI program twice
+#: when the caches were empty, and both workers did so at once.  Measured, from empty caches:
+#: the demo's search 74.8 and 91.2 s against 100.3 and 114.5 s with two (interleaved pairs),
+#: ``jaxsusp grid --n-eps 40 --n-rho 40`` 114.9 s against 140.5 s; with the caches filled the
+#: same within the noise (search 14.2–17.1 s against 14.1–16.7 s, four pairs; grid 41.4 and
+#: 39.6 s against 38.3 and 40.6 s), and the same records but for ``solve_time``.
+WORKER_DEVICES = 1
 
 
 def warm_task(synth, options: dict) -> None:
@@ -216,8 +224,8 @@ def warm_task(synth, options: dict) -> None:
     demo's search: a new worker's first generation took 1.6 s of solving, a steady one 0.2 s).
     One batch, on the first device only: XLA compiles a program once per device, and with
     empty caches a batch on each device made both workers compile twice at once (the demo's
-    search 86–89 s against 73–75 s).  The search's workers have one device each
-    (:func:`search.ga.search_pool`)."""
+    search 86–89 s against 73–75 s).  The workers now have one device each
+    (:data:`WORKER_DEVICES`)."""
     if not callable(getattr(synth, "many", None)):
         return
     granule = synth.granule(options) if callable(getattr(synth, "granule", None)) else 1

@@ -34,7 +34,8 @@ from jaxsusp.errors import InputError
 
 from .checkpoint import load_checkpoint, records_table, save_checkpoint, write_csv
 from .evaluate import (OBJECTIVE_SETS, OK, Envelope, EvalSetup, check_synth_options, evaluate_points,
-                       new_run_options, objectives, prepare_simulation, synthesize, warm_task)
+                       WORKER_DEVICES, new_run_options, objectives, prepare_simulation, synthesize,
+                       warm_task)
 from .executors import DEFAULT_TIME_LIMIT, SolvePool
 
 EPS_BOUNDS = (0.01, 0.99)  #: default ε range of the GA
@@ -215,15 +216,10 @@ def _state(cfg, algo, records, gen) -> dict:
 def search_pool(cfg: SearchConfig, synth=synthesize, executor: str = "local", workers: int | None = None,
                 scheduler: str | None = None) -> SolvePool:
     """The pool a search solves on (not started): each worker imports the synthesis and loads
-    its solve programs (:func:`search.evaluate.warm_task`) before its first task.
-
-    One XLA host device per local worker: XLA keys a CPU executable by its device, so a worker
-    with two compiled each LMI program twice when the caches were empty, and both workers did
-    so at once.  Measured, the demo's search from empty caches, two interleaved pairs: 74.8 and
-    91.2 s against 100.3 and 114.5 s with two devices a worker; caches filled, four pairs:
-    14.2–17.1 s against 14.1–16.7 s (the same within the machine's noise)."""
+    its solve programs (:func:`search.evaluate.warm_task`) before its first task; each has
+    :data:`~search.evaluate.WORKER_DEVICES` host devices."""
     return SolvePool(executor, workers, scheduler, cfg.time_limit, warm_module="jaxsusp.synthesis",
-                     warm_call=(warm_task, (synth, cfg.synth_options)), worker_devices=1)
+                     warm_call=(warm_task, (synth, cfg.synth_options)), worker_devices=WORKER_DEVICES)
 
 
 def run_search(cfg: SearchConfig, out_dir: str | Path | None = None, pool: SolvePool | None = None,

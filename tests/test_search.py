@@ -442,11 +442,13 @@ def device_count_of(_):
 @pytest.mark.parametrize("devices", [1, 2])
 def test_worker_devices_sets_each_workers_host_devices(devices):
     """Each local worker starts its JAX backend with the host device count asked for, whatever
-    this process has; the search's pool asks for one (one compilation per LMI program)."""
+    this process has; the search's pool asks for WORKER_DEVICES (one: one compilation per LMI
+    program)."""
     with SolvePool("local", workers=1, time_limit=120, worker_devices=devices) as p:
         assert p.map(device_count_of, [(0,), (1,)]) == [devices, devices]
+    from search.evaluate import WORKER_DEVICES
     from search.ga import search_pool
 
-    assert search_pool(SearchConfig()).worker_devices == 1
+    assert search_pool(SearchConfig()).worker_devices == WORKER_DEVICES == 1
     with pytest.raises(InputError):
         SolvePool("local", worker_devices=0)
