@@ -291,8 +291,9 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
     from jaxsusp.io import nan_to_none
 
     from .checkpoint import GRID_CHECKPOINT, load_grid_checkpoint, save_grid_checkpoint
-    from .evaluate import WORKER_DEVICES, Envelope, EvalSetup
+    from .evaluate import Envelope, EvalSetup
     from .executors import SolvePool
+    from .solving import WORKER_DEVICES
     from .grid import grid_axes, plot_grid, read_pareto_csv, run_grid
 
     if args.resume:

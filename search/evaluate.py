@@ -5,12 +5,13 @@ A *synthesis function* has the signature ``synth(eps, rho, **options) -> dict`` 
 ``outcome`` (a :class:`jaxsusp.lmi.Status` value), ``gamma`` (float, NaN if none), ``K``
 (``(2, 6)`` gains or ``None``), ``reason`` and ``status`` (text), and optionally
 ``guaranteed_road_energy`` and ``ellipsoid_in_ts_region`` (the certificate's scope).  The real
-one is :data:`synthesize`, the single adapter to :mod:`jaxsusp.synthesis`; tests inject fakes.
+one is :data:`search.solving.synthesize`, the single adapter to :mod:`jaxsusp.synthesis`; tests
+inject fakes.
 A synthesis object may also offer ``many(points, **options) -> list[dict]`` over points
 ``(N, 3)`` = (ε, ρ_p, δ): :func:`evaluate_points` then hands each worker one chunk of the
 generation (or grid) instead of one point, so that a batched LMI backend sees the whole chunk;
 with ``granule(options) -> int`` (the points the backend solves as one batch) each chunk is
-made of whole batches (:func:`task_indices`).
+made of whole batches (:func:`search.solving.task_indices`).
 
 Every point becomes one *record*, a flat dict (one row of designs.csv), whose ``status`` is
 
@@ -34,8 +35,6 @@ from __future__ import annotations
 
 import functools
 import math
-import time
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,6 +43,8 @@ from jaxsusp.envelope import Envelope, envelope_margins  # noqa: F401 (the searc
 from jaxsusp.metrics import FLAG_TYRE_LIFT, flag_reason
 
 from .executors import SolvePool, TaskFailure
+from .solving import (WARM_POINT, WORKER_DEVICES, Synthesize, solve_chunk_task,  # noqa: F401 (API)
+                      solve_points, solve_task, synthesize, task_indices, warm_task)
 
 OK = "ok"
 #: The two objectives of each ranking, both minimised, as record keys (means over the set).
@@ -142,104 +143,12 @@ def check_synth_options(options: dict) -> dict:
     return out
 
 
-def _solved(res) -> dict:
-    """The synthesis-function dict of one :class:`jaxsusp.synthesis.DesignResult`."""
-    scope = res.as_dict()
-    return {
-        "outcome": str(res.outcome.value),
-        "gamma": float(res.gamma) if res.gamma is not None else math.nan,
-        "K": None if res.K is None else np.asarray(res.K, dtype=float).reshape(2, 6),
-        "reason": str(res.reason or ""),
-        "status": str(res.status or ""),
-        "solve_time": float(res.solve_time),
-        "solver": str(res.solver or ""),
-        "guaranteed_road_energy": scope.get("guaranteed_road_energy"),
-        "ellipsoid_in_ts_region": scope.get("ellipsoid_in_ts_region"),
-    }
-
-
-class Synthesize:
-    """Adapter to :mod:`jaxsusp.synthesis`: the one place that knows its API.
-
-    Called with one point it runs :func:`~jaxsusp.synthesis.design`; :meth:`many` runs
-    :func:`~jaxsusp.synthesis.design_many` over a chunk (each stage of the chunk in one batch
-    of the chosen LMI backend).  Picklable: workers receive it with their task.
-    """
-
-    def __call__(self, eps: float, rho: float, **options) -> dict:
-        from jaxsusp import synthesis
-
-        return _solved(synthesis.design(float(eps), float(rho), **options))
-
-    def granule(self, options: dict) -> int:
-        """Points the chosen LMI backend solves as one batch (see :func:`task_indices`)."""
-        from jaxsusp.lmi_backends import batch_rows
-
-        return batch_rows(str(options.get("backend", "cvxpy")))
-
-    def many(self, points, **options) -> list[dict]:
-        from jaxsusp import synthesis
-
-        pts = np.asarray(points, dtype=float).reshape(-1, 3)
-        delta = np.where(np.isnan(pts[:, 2]), synthesis.DEFAULT_DELTA, pts[:, 2])  # δ per point
-        return [_solved(r) for r in synthesis.design_many(pts[:, 0], pts[:, 1], delta=delta, **options)]
-
-
-synthesize = Synthesize()
-
-
-def solve_task(synth, eps: float, rho: float, options: dict) -> dict:
-    """Worker side: run ``synth`` and time it [s].  Exceptions propagate (the pool records them)."""
-    t0 = time.perf_counter()
-    with warnings.catch_warnings():  # solver chatter; the result's reason says what matters
-        warnings.simplefilter("ignore")
-        out = dict(synth(eps, rho, **options))
-    out.setdefault("solve_time", time.perf_counter() - t0)
-    return out
-
-
-def solve_chunk_task(synth, points: np.ndarray, options: dict) -> list[dict]:
-    """Worker side: ``synth.many`` over a chunk of points ``(n, 3)``."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return [dict(o) for o in synth.many(points, **options)]
-
-
-#: Where a worker's warm-up solves (ε, ρ_p): inside the search's and the paper's regions, so
-#: that both stages run.
-WARM_POINT = (0.5, 1e-4)
-#: XLA host devices in each solve worker (the search's and the grid's pools).  XLA keys a
-#: compiled CPU program by its device, so a worker with two compiled each LMI program twice
-#: when the caches were empty, and both workers did so at once.  Measured, from empty caches:
-#: the demo's search 74.8 and 91.2 s against 100.3 and 114.5 s with two (interleaved pairs),
-#: ``jaxsusp grid --n-eps 40 --n-rho 40`` 114.9 s against 140.5 s; with the caches filled the
-#: same within the noise (search 14.2–17.1 s against 14.1–16.7 s, four pairs; grid 41.4 and
-#: 39.6 s against 38.3 and 40.6 s), and the same records but for ``solve_time``.
-WORKER_DEVICES = 1
-
-
-def warm_task(synth, options: dict) -> None:
-    """Worker side, before its first task (:class:`SolvePool`'s ``warm_call``): one batch of
-    ``synth.many`` at :data:`WARM_POINT`, so that the solve programs are loaded (measured, the
-    demo's search: a new worker's first generation took 1.6 s of solving, a steady one 0.2 s).
-    One batch, on the first device only: XLA compiles a program once per device, and with
-    empty caches a batch on each device made both workers compile twice at once (the demo's
-    search 86–89 s against 73–75 s).  The workers now have one device each
-    (:data:`WORKER_DEVICES`)."""
-    if not callable(getattr(synth, "many", None)):
-        return
-    granule = synth.granule(options) if callable(getattr(synth, "granule", None)) else 1
-    opts = {k: v for k, v in options.items() if k != "delta"}
-    point = [*WARM_POINT, float(options.get("delta", math.nan))]
-    solve_chunk_task(synth, np.tile(point, (granule, 1)), opts)
-
-
 def prepare_simulation(setup: EvalSetup, population: int) -> None:
     """Load the stored simulation programs a generation of up to ``population`` designs runs
     (RK4 at every padded group size, the stiff path at the smallest) without running them: the
     search calls it while its solve workers start, which this process would otherwise wait for.
     Measured, the demo's search with the caches filled, three interleaved pairs: 14.3–15.0 s
-    against 15.4–16.0 s without this and the workers' warm-up (:func:`warm_task`)."""
+    against 15.4–16.0 s without this and the workers' warm-up (:func:`search.solving.warm_task`)."""
     from jaxsusp.scenarios import prepare_scenarios
 
     sset = setup.scenario_set()
@@ -345,62 +254,10 @@ def evaluate_points(points: np.ndarray, pool: SolvePool, setup: EvalSetup, synth
     if points.ndim == 2 and points.shape[1] == 2:
         points = np.column_stack([points, np.full(len(points), float(opts.get("delta", math.nan)))])
     points = points.reshape(-1, 3)
-    if callable(getattr(synth, "many", None)):
-        solved = _solve_in_chunks(points, pool, synth, opts, on_solved)
-    else:
-        solved = pool.map(solve_task, _point_tasks(synth, points, opts), on_done=on_solved)
+    solved = solve_points(points, pool, synth, opts, on_solved)
     records = [_record_from_solve(pt, s) for pt, s in zip(points, solved)]
     simulate_records(records, setup)
     return records
-
-
-def _point_tasks(synth, points: np.ndarray, opts: dict) -> list[tuple]:
-    """One :func:`solve_task` per point (ε, ρ_p, δ); a NaN δ leaves the options' (or default)."""
-    return [(synth, e, r, {**opts, **({} if math.isnan(d) else {"delta": d})}) for e, r, d in points]
-
-
-def task_indices(n: int, workers: int, granule: int = 1) -> list[np.ndarray]:
-    """The points of each worker's task: blocks of ``granule`` consecutive points dealt out in
-    turn to at most ``workers`` tasks, so that a backend that solves ``granule`` points as one
-    padded batch gets whole batches (at most one partial).  With fewer blocks than workers,
-    an even split.  Why: 24 points on 2 workers as 12 + 12 made each worker solve a batch of 8
-    and one of 4 padded to 8 (32 rows for 24 points); as 16 + 8 they are 24 rows.  Measured,
-    the demo's search (seed 0, 15 generations, both ways four times, interleaved): solving took
-    4.97–5.16 s against 5.24–5.63 s, the records the same but for solve_time."""
-    granule = max(1, int(granule))
-    blocks = [np.arange(k, min(k + granule, n)) for k in range(0, n, granule)]
-    workers = max(1, min(int(workers), n))
-    if len(blocks) < workers:
-        return [c for c in np.array_split(np.arange(n), workers) if len(c)]
-    return [np.concatenate(blocks[j::workers]) for j in range(workers)]
-
-
-def _solve_in_chunks(points: np.ndarray, pool: SolvePool, synth, opts: dict, on_solved=None) -> list:
-    """One task per worker, each a chunk of the points (δ per point: its column, else the
-    options', else the synthesis default).  A chunk that fails (an exception, a timeout, a
-    crash) is re-run point by point, so that a failure is charged to the point that causes it."""
-    pts = points.copy()
-    pts[np.isnan(pts[:, 2]), 2] = float(opts.get("delta", math.nan))
-    opts = {k: v for k, v in opts.items() if k != "delta"}
-    granule = synth.granule(opts) if callable(getattr(synth, "granule", None)) else 1
-    chunks = task_indices(len(pts), int(getattr(pool, "capacity", 1) or 1), granule)
-
-    solved: list = [None] * len(pts)
-    results = pool.map(solve_chunk_task, [(synth, pts[c], opts) for c in chunks])
-    retry = []
-    for c, res in zip(chunks, results):
-        if isinstance(res, TaskFailure) or len(res) != len(c):
-            retry.extend(int(i) for i in c)
-            continue
-        for j, i in enumerate(c):
-            solved[int(i)] = res[j]
-            if on_solved:
-                on_solved(int(i))
-    if retry:
-        tasks = _point_tasks(synth, pts[retry], opts)
-        for i, res in zip(retry, pool.map(solve_task, tasks, on_done=lambda k: on_solved and on_solved(retry[k]))):
-            solved[i] = res
-    return solved
 
 
 def objectives(records: list[dict], setup: EvalSetup) -> tuple[np.ndarray, np.ndarray]:

@@ -34,9 +34,9 @@ from jaxsusp.errors import InputError
 
 from .checkpoint import load_checkpoint, records_table, save_checkpoint, write_csv
 from .evaluate import (OBJECTIVE_SETS, OK, Envelope, EvalSetup, check_synth_options, evaluate_points,
-                       WORKER_DEVICES, new_run_options, objectives, prepare_simulation, synthesize,
-                       warm_task)
+                       new_run_options, objectives, prepare_simulation)
 from .executors import DEFAULT_TIME_LIMIT, SolvePool
+from .solving import WORKER_DEVICES, synthesize, warm_task
 
 EPS_BOUNDS = (0.01, 0.99)  #: default ε range of the GA
 LOG_RHO_BOUNDS = (-8.0, 2.0)  #: default log10 ρ_p range of the GA
@@ -216,8 +216,8 @@ def _state(cfg, algo, records, gen) -> dict:
 def search_pool(cfg: SearchConfig, synth=synthesize, executor: str = "local", workers: int | None = None,
                 scheduler: str | None = None) -> SolvePool:
     """The pool a search solves on (not started): each worker imports the synthesis and loads
-    its solve programs (:func:`search.evaluate.warm_task`) before its first task; each has
-    :data:`~search.evaluate.WORKER_DEVICES` host devices."""
+    its solve programs (:func:`search.solving.warm_task`) before its first task; each has
+    :data:`~search.solving.WORKER_DEVICES` host devices."""
     return SolvePool(executor, workers, scheduler, cfg.time_limit, warm_module="jaxsusp.synthesis",
                      warm_call=(warm_task, (synth, cfg.synth_options)), worker_devices=WORKER_DEVICES)
 

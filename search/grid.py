@@ -19,7 +19,8 @@ from jaxsusp.controllers import PRESETS
 from jaxsusp.errors import InputError
 
 from .checkpoint import records_table, write_csv
-from .evaluate import OK, EvalSetup, evaluate_points, synthesize
+from .evaluate import OK, EvalSetup, evaluate_points
+from .solving import synthesize
 from .executors import SolvePool
 
 GRID_EPS = (0.02, 0.98)  #: default ε range of the grid (cell centres)
