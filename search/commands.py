@@ -293,8 +293,8 @@ def run_grid_cmd(args: argparse.Namespace) -> int:
     from .checkpoint import GRID_CHECKPOINT, load_grid_checkpoint, save_grid_checkpoint
     from .evaluate import Envelope, EvalSetup
     from .executors import SolvePool
-    from .solving import WORKER_DEVICES
     from .grid import grid_axes, plot_grid, read_pareto_csv, run_grid
+    from .solving import WORKER_DEVICES
 
     if args.resume:
         refuse_on_resume(args, GRID_RESUME_ALLOWED)

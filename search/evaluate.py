@@ -43,8 +43,7 @@ from jaxsusp.envelope import Envelope, envelope_margins  # noqa: F401 (the searc
 from jaxsusp.metrics import FLAG_TYRE_LIFT, flag_reason
 
 from .executors import SolvePool, TaskFailure
-from .solving import (WARM_POINT, WORKER_DEVICES, Synthesize, solve_chunk_task,  # noqa: F401 (API)
-                      solve_points, solve_task, synthesize, task_indices, warm_task)
+from .solving import solve_points, synthesize
 
 OK = "ok"
 #: The two objectives of each ranking, both minimised, as record keys (means over the set).
@@ -92,7 +91,7 @@ def _scenario_set(spec: str):
     return load_scenarios(spec)
 
 
-#: Options of :func:`synthesize` a search may set (``--synth NAME=VALUE``), with their parsers.
+#: Options of :func:`~search.solving.synthesize` a search may set (``--synth NAME=VALUE``), with their parsers.
 SYNTH_OPTIONS = ("criterion", "delta", "solver", "ellipsoid_in_region", "backend")
 #: The LMI backend of a new search or grid: the batched barrier method, cvxpy/Clarabel for
 #: the points it does not verify (every answer verified either way).  Measured in one sitting,

@@ -20,8 +20,8 @@ from jaxsusp.errors import InputError
 
 from .checkpoint import records_table, write_csv
 from .evaluate import OK, EvalSetup, evaluate_points
-from .solving import synthesize
 from .executors import SolvePool
+from .solving import synthesize
 
 GRID_EPS = (0.02, 0.98)  #: default ε range of the grid (cell centres)
 GRID_LOG_RHO = (-8.0, 2.0)  #: default log10 ρ_p range of the grid (cell centres)

@@ -151,7 +151,7 @@ def test_crash_hang_error_and_nan_stay_in_their_rows(pool):
     (24, 2, 8, [16, 8]), (12, 2, 8, [8, 4]), (5, 2, 8, [3, 2]), (1600, 2, 8, [800, 800]),
     (24, 2, 1, [12, 12]), (3, 4, 8, [1, 1, 1]), (0, 2, 8, [])])
 def test_tasks_hold_whole_batches_of_the_backend(n, workers, granule, sizes):
-    from search.evaluate import task_indices
+    from search.solving import task_indices
 
     tasks = task_indices(n, workers, granule)
     assert [len(t) for t in tasks] == sizes
@@ -420,7 +420,7 @@ class _Recorder:
 
 
 def test_warm_task_solves_one_batch_at_the_warm_point():
-    from search.evaluate import WARM_POINT, warm_task
+    from search.solving import WARM_POINT, warm_task
 
     synth = _Recorder()
     warm_task(synth, {"backend": "jax", "delta": 0.3})
@@ -446,7 +446,7 @@ def test_worker_devices_sets_each_workers_host_devices(devices):
     program)."""
     with SolvePool("local", workers=1, time_limit=120, worker_devices=devices) as p:
         assert p.map(device_count_of, [(0,), (1,)]) == [devices, devices]
-    from search.evaluate import WORKER_DEVICES
+    from search.solving import WORKER_DEVICES
     from search.ga import search_pool
 
     assert search_pool(SearchConfig()).worker_devices == WORKER_DEVICES == 1
