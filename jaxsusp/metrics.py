@@ -31,6 +31,9 @@ FLAG_TOO_STIFF = 4  #: too stiff for the fixed-step path and the implicit fallba
 FLAG_STEP_FAILURE = 8  #: the adaptive (diffrax) integrator failed, e.g. ran out of steps
 FLAG_UNSTABLE = 16  #: an unsaturated closed loop A(f) + B2·K_h(f) has an eigenvalue with Re ≥ 0
 FLAG_TYRE_LIFT = 32  #: k_t·|z_u − z_r| exceeded the static load: the wheel left the road
+#: the stiff path's step is too coarse for this run: ROS2's error estimate of the voltage
+#: reached u_lim in some step (:class:`jaxsusp.solvers.Rosenbrock`)
+FLAG_STIFF_STEP = 64
 
 FLAG_TEXT = {
     FLAG_NONFINITE: "non-finite state (diverged)",
@@ -39,6 +42,7 @@ FLAG_TEXT = {
     FLAG_STEP_FAILURE: "adaptive integrator failed (max steps or step-size collapse)",
     FLAG_UNSTABLE: "closed loop unstable at a T-S operating point: not simulated",
     FLAG_TYRE_LIFT: "tyre lift-off: dynamic tyre load above the static load, model (1) invalid",
+    FLAG_STIFF_STEP: "stiff path not converged: its voltage error estimate reached u_lim (saturation and peaks unreliable)",
 }
 
 #: Metric names in report order (plus the observed range of f and h1).

@@ -25,11 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .controllers import Controller
+from .controllers import Controller, ValveController
 from .dynamics import (
     Sample, components, field_components, nonlinear_rows, observe, plant_matrices, split_gains, vector_field,
 )
-from .metrics import FLAG_STEP_FAILURE, Observer
+from .metrics import FLAG_STEP_FAILURE, FLAG_STIFF_STEP, Observer
 from .params import PlantParams
 from .roads import Phasors, Road, bump_velocity, half_step_rotation, road_input, velocity_from_phasors
 from .solvers import RK4, Adaptive, LowRankJacobian, Rosenbrock, diffrax_solver, rk4_step, ros2_step
@@ -121,9 +121,9 @@ def rollout(plant: PlantParams, controller: Controller, road: Road | RoadTable, 
         rows = nonlinear_rows(controller)
         jac = (LowRankJacobian.build(m.A0, dt / solver.substeps, rows)
                if isinstance(solver, Rosenbrock) and rows is not None else None)
-        acc, ys = _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record,
-                                   checkpoint_block, jac, n_observed, (m, controller))
-        result = observer.finalize(acc, n_steps if n_observed is None else n_observed)
+        acc, ys, solver_flags = _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record,
+                                                 checkpoint_block, jac, n_observed, (m, controller))
+        result = observer.finalize(acc, n_steps if n_observed is None else n_observed, solver_flags)
         xs, samples = ys if record else (None, None)
     elif isinstance(road, RoadTable):
         raise TypeError("a RoadTable serves the fixed-step solvers only; give the adaptive one the Road")
@@ -167,7 +167,9 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
     and within an interval the sinusoids' phasors are rotated by half steps
     (:class:`jaxsusp.roads.Phasors`); a :class:`RoadTable` gives those same values read off.
     ``inputs``: the run's plant matrices and controller (the field is theirs, and the carry
-    starts batched as they are: :func:`_batched_as`)."""
+    starts batched as they are: :func:`_batched_as`).  Returns (observer accumulator, the
+    recorded ys or None, solver flags: :data:`~jaxsusp.metrics.FLAG_STIFF_STEP` where ROS2's
+    error estimate of the voltage reached its tolerance within the observed samples)."""
     field = _field_of(*inputs)
     substeps = solver.substeps
     rk4 = isinstance(solver, RK4)
@@ -180,9 +182,21 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
         if table and isinstance(count, int) and count and road.substeps % count:
             raise ValueError(f"a table of {road.substeps} substeps serves no solver of {count}")
 
+    # ROS2 with a valve controller: the carried state is (x, the largest voltage error estimate
+    # so far), each step's estimate |u(x⁺) − u(x + h·k1)| (see Rosenbrock.voltage_tol)
+    controller = inputs[1]
+    checked = not rk4 and solver.voltage_tol is not None and isinstance(controller, ValveController)
+
     def step(x, h, w, wm, w1, field=field):  # x: the tuple of the 6 components (see the carry below)
         if rk4:
             return rk4_step(field, x, h, w, wm, w1, solver.unroll_stages)
+        if checked:
+            x, worst = x
+            new, first = (ros2_step(field, x, h, w, w1, jac, embedded=True) if jac is not None
+                          else ros2_step(field, jnp.stack(x), h, w, w1, embedded=True))
+            p = inputs[0].p
+            du = jnp.abs(controller.voltage(p, components(new)) - controller.voltage(p, components(first)))
+            return components(new), jnp.maximum(worst, du)
         return components(ros2_step(field, x, h, w, w1, jac) if jac is not None
                           else ros2_step(field, jnp.stack(x), h, w, w1))
 
@@ -218,6 +232,10 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
         k, x0, w0, acc = carry
         t0 = k * dt
         x, w = advance(x0, w0, t0, row, substeps)
+        if checked:  # the estimate counts within the observed samples only
+            (x, worst), before = x, x0[1]
+            if n_observed is not None:
+                worst = jnp.where(k < n_observed, worst, before)
         if refine:
             # Where x6 changed sign the field jumps (see RK4.refine): that member's interval
             # again at refine × substeps steps.  The repeat is computed whenever any member of
@@ -257,7 +275,8 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
             else:
                 x, w = jax.lax.cond(crossed, again, lambda: (x, w))
         s = sample(x, t0 + dt, row[1:]) if table else sample(x, t0 + dt)
-        return (k + 1, x, w, _observed(observer, acc, s, k, n_observed)), ((jnp.stack(x), s) if record else None)
+        ys = (jnp.stack(x), s) if record else None
+        return (k + 1, (x, worst) if checked else x, w, _observed(observer, acc, s, k, n_observed)), ys
 
     # The sample index rides in the carry (no length-n array of indices: a long horizon
     # costs time, not memory).  The state is carried as a tuple of its 6 components: under
@@ -265,12 +284,19 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
     # N = 1024 gain sets, 3 substeps, one core: 24–26 ns per field evaluation and member
     # against 38–43 ns with an (N, 6) state and a batched dot per product).
     w0 = road.w[0, 0] if table else road_input(road, 0.0)[1]
-    carry = (jnp.asarray(0), *_batched_as((components(jnp.zeros(6, jnp.result_type(w0))), w0, observer.init()),
+    x0 = components(jnp.zeros(6, jnp.result_type(w0)))
+    carry = (jnp.asarray(0), *_batched_as(((x0, jnp.zeros_like(w0)) if checked else x0, w0, observer.init()),
                                           (inputs, w0)))
     xs = (road.w, road.zr, road.w_sample) if table else None
+
+    def flags(x):
+        if not checked:
+            return 0
+        return jnp.where(x[1] >= solver.voltage_tol * inputs[0].p.ulim, FLAG_STIFF_STEP, 0)
+
     if block is None:
-        (_, _, _, acc), ys = jax.lax.scan(interval, carry, xs, length=n_steps)
-        return acc, ys
+        (_, x, _, acc), ys = jax.lax.scan(interval, carry, xs, length=n_steps)
+        return acc, ys, flags(x)
     if record or n_steps % block:
         raise ValueError(f"checkpoint_block {block} must divide n_steps {n_steps}, without record")
     if xs is not None:
@@ -280,8 +306,8 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
     def run_block(carry, xs):
         return jax.lax.scan(interval, carry, xs, length=block)[0], None
 
-    (_, _, _, acc), _ = jax.lax.scan(run_block, carry, xs, length=n_steps // block)
-    return acc, None
+    (_, x, _, acc), _ = jax.lax.scan(run_block, carry, xs, length=n_steps // block)
+    return acc, None, flags(x)
 
 
 def _batched_as(tree, like):

@@ -65,9 +65,21 @@ class Rosenbrock(eqx.Module):
     road's ∂f/∂t costs no order; L-stable with γ = 1 + 1/√2, so a pole at −1e7 s⁻¹ is damped at
     any step instead of limiting it.  The Jacobian is the exact one at each step's start
     (``jax.jacfwd``): a frozen one would freeze the spool whenever the valve saturates.
+
+    L-stable is not accurate: at a step far beyond a fast mode's time constant the run can
+    leave the true trajectory (a design of the grid, (ε 0.02, ρ_p 7.4e-4) on iso-C:5@12: peak
+    voltage 40.8 V at 8 steps per ms, 4.95 V at 64 and by Kvaerno5; saturation 0.54 % against
+    0.08 %).  So each step also gives the embedded first-order solution x + h·k1, and a run
+    whose commanded voltage differs between the two by ``voltage_tol``·u_lim or more in any
+    step is flagged (:data:`jaxsusp.metrics.FLAG_STIFF_STEP`).  Measured, 8 stiff grid designs
+    on the 7 train scenarios at 8 steps: that estimate was at most 0.47 V (mostly below
+    0.05 V) on the 30 runs whose peak voltage and saturation agreed with 64 steps, and 20 V
+    or more on the 26 whose saturation did not (2–4× off); u_lim is 2.5 V.
     """
 
     substeps: int = 8
+    #: flag a run once one step's voltage error estimate reaches this × u_lim (None: never)
+    voltage_tol: float | None = eqx.field(static=True, default=1.0)
 
     nodes = (0, 2)
 
@@ -152,7 +164,7 @@ class LowRankJacobian(eqx.Module):
         return LowRankJacobian(A, Minv, Minv @ U, tuple(rows))
 
 
-def ros2_step(field, x, h, w0, w1, jac: LowRankJacobian | None = None):
+def ros2_step(field, x, h, w0, w1, jac: LowRankJacobian | None = None, embedded: bool = False):
     """One ROS2 step of ``ẋ = field(x, w)`` with step ``h`` [s], road velocity ``w0``/``w1``
     at the step's start/end [m/s]:
 
@@ -161,7 +173,8 @@ def ros2_step(field, x, h, w0, w1, jac: LowRankJacobian | None = None):
 
     ``jac`` (:class:`LowRankJacobian`): solve by its structure, on the state as the tuple of
     its 6 components (an array ``(6,)`` is split into one), returning a tuple; None: a dense
-    6×6 LU on the array ``x`` ``(6,)``, returning an array.
+    6×6 LU on the array ``x`` ``(6,)``, returning an array.  ``embedded``: return
+    (x⁺, x + h k1), the step and its embedded first-order solution (an error estimate).
     """
     if jac is None:
         n = x.shape[0]
@@ -170,7 +183,8 @@ def ros2_step(field, x, h, w0, w1, jac: LowRankJacobian | None = None):
         lu = jax.scipy.linalg.lu_factor(jnp.eye(n, dtype=x.dtype) - (ROS2_GAMMA * h) * J)
         k1 = jax.scipy.linalg.lu_solve(lu, f0)
         k2 = jax.scipy.linalg.lu_solve(lu, field(x + h * k1, w1) - 2.0 * k1)
-        return x + h * (1.5 * k1 + 0.5 * k2)
+        x1 = x + h * (1.5 * k1 + 0.5 * k2)
+        return (x1, x + h * k1) if embedded else x1
     # Every product below is a sum of scalar products over the components, not a matrix
     # product: under jax.vmap a matrix product is a batched dot, a kernel of its own that
     # fuses with nothing (see jaxsusp.dynamics._affine).  Measured, the stiff grid designs of
@@ -197,9 +211,11 @@ def ros2_step(field, x, h, w0, w1, jac: LowRankJacobian | None = None):
         return [y[i] + scalar_dot([jac.Z[i, b] for b in range(len(rows))], s) for i in range(n)]
 
     k1 = solve(f0)
-    f1 = f(tuple(x[i] + h * k1[i] for i in range(n)), w1)
+    first = tuple(x[i] + h * k1[i] for i in range(n))  # the embedded first-order solution
+    f1 = f(first, w1)
     k2 = solve([f1[i] - 2.0 * k1[i] for i in range(n)])
-    return tuple(x[i] + h * (1.5 * k1[i] + 0.5 * k2[i]) for i in range(n))
+    x1 = tuple(x[i] + h * (1.5 * k1[i] + 0.5 * k2[i]) for i in range(n))
+    return (x1, first) if embedded else x1
 
 
 def _solve_small(C, b):

@@ -311,3 +311,47 @@ def test_repeating_the_crossing_members_only_equals_repeating_the_batch(plant, r
         a, b = (np.asarray(getattr(m, name)) for m in runs)
         assert np.all(np.isfinite(a))
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)
+
+
+#: Two certified designs of the grid's range (JAX backend, δ 0.1) that both take the stiff path
+#: on iso-C:5@12: at (ε 0.02, ρ_p 7.4e-4) ROS2's 8 steps per ms leave the true trajectory after
+#: about 4 s; at (ε 0.03, ρ_p 1e-3) they do not.
+UNRESOLVED = np.array([[5833.176644548335, 5114.906528528387, 1208.5226534718831, -946.6215628672356, -0.34679887015433564, -302849.66479542473],
+    [5532.318397267518, 4890.818829940261, 1168.9439200057077, -920.3104941294642, -0.3289075220213243, -311599.6018372568]])
+RESOLVED = np.array([[3386.8703675509796, 3379.2561994605776, 740.6738504661369, -577.7605950507751, -0.2013512448408861, -187166.65038615742],
+    [3158.225383866526, 3185.676744470531, 709.6984155125019, -557.5608476948024, -0.18775443804342143, -193449.76176940717]])
+
+
+def test_ros2_flags_a_run_its_step_does_not_resolve():
+    """ROS2's convergence check (flag 64) against diffrax's Kvaerno5 (rtol 1e-8), an
+    independent implicit method with error control, on the same 5 s: the flagged run's peak
+    voltage at 8 steps is several times Kvaerno5's (measured 43.7 V against 4.95 V) and its
+    saturation share off (0.54 % against 0.08 %); the unflagged run's peak voltage agrees to
+    1e-3.  With the check off (``voltage_tol=None``) the same run comes back valid."""
+    from jaxsusp.metrics import FLAG_STIFF_STEP, MetricsObserver
+    from jaxsusp.rollout import rollout
+    from jaxsusp.scenarios import load_scenarios
+    from jaxsusp.solvers import Adaptive, Rosenbrock
+
+    sc = next(s for s in load_scenarios("train") if s.name.startswith("iso-C:5@12"))
+    p, road = sc.params(), sc.road.build()
+    K, eps = np.stack([UNRESOLVED, RESOLVED]), np.array([0.02, 0.03])
+    assert solver_histogram(p, K) == {f"ros2x{ROSENBROCK_SUBSTEPS}": 2}
+    m = js.simulate_batch(p, K, road, duration=5.0, eps=eps)
+    assert m.flags[0] & FLAG_STIFF_STEP and not m.valid[0]
+    assert m.flags[1] == 0 and m.valid[1]
+
+    def run(solver, j):  # one member at a time: vmapped, Kvaerno5 failed on the first (flags 43)
+        fn = jax.jit(lambda k, e: rollout(p, js.FuzzyPDC(k, e), road, solver, MetricsObserver(1e-3), 5000, 1e-3)[0])
+        return fn(jnp.asarray(K[j]), eps[j])
+
+    for j in (0, 1):
+        ref = run(Adaptive("kvaerno5", 1e-8, 1e-10), j)
+        assert bool(ref.valid)
+        if j == 0:
+            assert m.max_voltage[0] > 3.0 * float(ref.max_voltage)
+            assert m.saturation_fraction[0] > 3.0 * float(ref.saturation_fraction)
+        else:
+            assert m.max_voltage[1] == pytest.approx(float(ref.max_voltage), rel=1e-3)
+            assert m.saturation_fraction[1] == float(ref.saturation_fraction)
+    assert int(run(Rosenbrock(ROSENBROCK_SUBSTEPS, voltage_tol=None), 0).flags) == 0
