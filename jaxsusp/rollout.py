@@ -190,15 +190,15 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
     def step(x, h, w, wm, w1, field=field):  # x: the tuple of the 6 components (see the carry below)
         if rk4:
             return rk4_step(field, x, h, w, wm, w1, solver.unroll_stages)
-        if checked:
-            x, worst = x
-            new, first = (ros2_step(field, x, h, w, w1, jac, embedded=True) if jac is not None
-                          else ros2_step(field, jnp.stack(x), h, w, w1, embedded=True))
-            p = inputs[0].p
-            du = jnp.abs(controller.voltage(p, components(new)) - controller.voltage(p, components(first)))
-            return components(new), jnp.maximum(worst, du)
-        return components(ros2_step(field, x, h, w, w1, jac) if jac is not None
-                          else ros2_step(field, jnp.stack(x), h, w, w1))
+        x, worst = x if checked else (x, None)
+        out = (ros2_step(field, x, h, w, w1, jac, embedded=checked) if jac is not None
+               else ros2_step(field, jnp.stack(x), h, w, w1, embedded=checked))
+        if not checked:
+            return components(out)
+        new, first = out
+        p = inputs[0].p
+        du = jnp.abs(controller.voltage(p, components(new)) - controller.voltage(p, components(first)))
+        return components(new), jnp.maximum(worst, du)
 
     def advance(x, w, t0, row, count, field=field):
         """(x, w) after one sample interval of ``count`` steps from ``x`` (of ``field``)."""

@@ -71,10 +71,11 @@ class Rosenbrock(eqx.Module):
     voltage 41.6 V at 8 steps per ms, 4.95 V at 64 and by Kvaerno5; saturation 0.52 % against
     0.08 %).  So each step also gives the embedded first-order solution x + h·k1, and a run
     whose commanded voltage differs between the two by ``voltage_tol``·u_lim or more in any
-    step is flagged (:data:`jaxsusp.metrics.FLAG_STIFF_STEP`).  Measured, 8 stiff grid designs
-    on the 7 train scenarios at 8 steps: that estimate was at most 0.47 V (mostly below
-    0.05 V) on the 35 runs whose peak voltage and saturation agreed with 64 steps, and 20 V
-    or more on the 21 whose saturation did not (1.3–4× off); u_lim is 2.5 V.
+    step is flagged (:data:`jaxsusp.metrics.FLAG_STIFF_STEP`).  Measured, 8 stiff designs of the
+    grid's range (ε 0.02–0.2, ρ_p 1e-7–1e-3) on the 7 train scenarios at 8 steps: that
+    estimate was at most 0.47 V (mostly below 0.05 V) on the 35 runs whose peak voltage and
+    saturation agreed with 64 steps, and 20 V or more on the 21 whose saturation did not
+    (1.3–4× off); u_lim is 2.5 V.
     """
 
     substeps: int = 8
