@@ -32,7 +32,7 @@ from .dynamics import (
 from .metrics import FLAG_STEP_FAILURE, FLAG_STIFF_STEP, Observer
 from .params import PlantParams
 from .roads import Phasors, Road, bump_velocity, half_step_rotation, road_input, velocity_from_phasors
-from .solvers import RK4, Adaptive, LowRankJacobian, Rosenbrock, diffrax_solver, rk4_step, ros2_step
+from .solvers import RK4, Adaptive, LowRankJacobian, Rosenbrock, diffrax_solver, compensated_add, rk4_step, ros2_step
 
 
 class RoadTable(eqx.Module):
@@ -186,8 +186,18 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
     # so far), each step's estimate |u(x⁺) − u(x + h·k1)| (see Rosenbrock.voltage_tol)
     controller = inputs[1]
     checked = not rk4 and solver.voltage_tol is not None and isinstance(controller, ValveController)
+    w0 = road.w[0, 0] if table else road_input(road, 0.0)[1]
+    # RK4 in float32: the state is carried as (x, its Kahan compensation), see compensated_add
+    compensated = rk4 and jnp.result_type(w0) == jnp.float32
+
+    def state(x):
+        """The state's 6 components from the carried x (without a compensation)."""
+        return x[0] if compensated else x
 
     def step(x, h, w, wm, w1, field=field):  # x: the tuple of the 6 components (see the carry below)
+        if compensated:
+            x, lo = x
+            return compensated_add(x, lo, rk4_step(field, x, h, w, wm, w1, solver.unroll_stages, increment=True))
         if rk4:
             return rk4_step(field, x, h, w, wm, w1, solver.unroll_stages)
         x, worst = x if checked else (x, None)
@@ -244,7 +254,7 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
             # compared at the interval's ends only (a flag per substep cost 16 % of the whole
             # loop instead of 3 %, measured at N = 4096, 2 host devices; the same errors on
             # road (25)).  A NaN member never counts: it must not slow its batch down.
-            c = jnp.sign(x0[5]) * jnp.sign(x[5]) < 0
+            c = jnp.sign(state(x0)[5]) * jnp.sign(state(x)[5]) < 0
 
             def again():
                 fine = advance(x0, w0, t0, row, refine * substeps)
@@ -274,8 +284,8 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
                 x, w = jax.lax.switch(which, [lambda: (x, w), few, again])
             else:
                 x, w = jax.lax.cond(crossed, again, lambda: (x, w))
-        s = sample(x, t0 + dt, row[1:]) if table else sample(x, t0 + dt)
-        ys = (jnp.stack(x), s) if record else None
+        s = sample(state(x), t0 + dt, row[1:]) if table else sample(state(x), t0 + dt)
+        ys = (jnp.stack(state(x)), s) if record else None
         return (k + 1, (x, worst) if checked else x, w, _observed(observer, acc, s, k, n_observed)), ys
 
     # The sample index rides in the carry (no length-n array of indices: a long horizon
@@ -283,8 +293,8 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
     # vmap, 6 contiguous (N,) arrays that elementwise kernels read and write (measured at
     # N = 1024 gain sets, 3 substeps, one core: 24–26 ns per field evaluation and member
     # against 38–43 ns with an (N, 6) state and a batched dot per product).
-    w0 = road.w[0, 0] if table else road_input(road, 0.0)[1]
     x0 = components(jnp.zeros(6, jnp.result_type(w0)))
+    x0 = (x0, x0) if compensated else x0
     carry = (jnp.asarray(0), *_batched_as(((x0, jnp.zeros_like(w0)) if checked else x0, w0, observer.init()),
                                           (inputs, w0)))
     xs = (road.w, road.zr, road.w_sample) if table else None

@@ -271,13 +271,15 @@ def simulate_batch(
     cost); those beyond :data:`~jaxsusp.stepsize.MAX_SUBSTEPS` do too with
     ``stiff="implicit"``, go to diffrax's adaptive Kvaerno5 with ``stiff="adaptive"``
     (accurate, unbounded cost), or are flagged ``FLAG_TOO_STIFF`` with ``stiff="flag"``.  :func:`solver_histogram` says which members take which path.
-    ``dtype="float32"``: the RK4 members integrate their state in single precision (the
-    metrics' sums, maxima and the W_k filter stay double), a fast path checked against the
-    float64 default in ``tests/test_sim_fast.py``; the Rosenbrock and adaptive paths stay
-    float64.  Measured on road (25), 5 s, 2048 paper24-like sets, 2 host devices: 1.29× the
-    throughput, RMS metrics within 2.3e-7 (rms_accel), 1.2e-6 (rms_zs) of float64 and peaks
-    within 7e-6 (max_voltage; 1.3e-5 for paper26 at 12 substeps); on a bump road rms_zs
-    differed by 7.8e-6, hence not the default.
+    ``dtype="float32"``: the RK4 members integrate their state in single precision, summed
+    with Kahan's compensation (the metrics' sums, maxima and the W_k filter stay double), a
+    fast path checked against the float64 default in ``tests/test_sim_fast.py``; the
+    Rosenbrock and adaptive paths stay float64.  Measured, 256 paper24-like sets, 5 s, against
+    float64: RMS metrics within 2.5e-7 on road (25) and iso-C:4@8, peaks within 6.5e-6
+    (max_voltage; 2.3e-5 for paper26-like sets at 12 substeps, 2 s); on a bump road rms_zs
+    differed by 7.0e-6 (the compensation did not change it), hence not the default.
+    Throughput: 4096 sets on road (25), 5 s, 3186–3351 against 1763–1794 design-sims/s in
+    float64 (this machine, AVX2, two interleaved rounds).
     """
     require_x64()
     K = np.asarray(K, dtype=float)

@@ -94,7 +94,7 @@ class Adaptive(eqx.Module):
     max_steps: int = 200_000  #: a run that needs more is flagged, never returned as valid
 
 
-def rk4_step(field, x, h, w0, wm, w1, unroll: bool = False):
+def rk4_step(field, x, h, w0, wm, w1, unroll: bool = False, increment: bool = False):
     """One RK4 step of ``ẋ = field(x, w)`` with step ``h`` [s], given the road velocity at the
     step's start, middle and end [m/s]:
 
@@ -114,6 +114,8 @@ def rk4_step(field, x, h, w0, wm, w1, unroll: bool = False):
     metrics to the last digit (the simulator unrolls below ``STATIC_GROUP``; at 1024 sets on
     one road the loop ran 2-3x faster).
     The arithmetic is the textbook expression's, term by term, in its order.
+    ``increment``: return x⁺ − x = h/6·(k1 + 2k2 + 2k3 + k4) instead of x⁺ (for a caller that
+    adds it to a compensated sum, :func:`compensated_add`).
     """
     tm = jax.tree_util.tree_map
     dtype = jnp.result_type(*jax.tree_util.tree_leaves(x))
@@ -135,7 +137,26 @@ def rk4_step(field, x, h, w0, wm, w1, unroll: bool = False):
     k1 = field(x, w[0])  # x + 0·k is x, and 0 + 1·k1 is k1
     k3, total = jax.lax.fori_loop(1, 3, stage, (k1, k1), unroll=unroll)
     _, total = stage(3, (k3, total))
+    if increment:
+        return tm(lambda t: (h / 6.0) * t, total)
     return tm(lambda y, t: y + (h / 6.0) * t, x, total)
+
+
+def compensated_add(x, c, dx):
+    """(x + dx, its rounding error) by Kahan's compensated summation, for pytrees ``x`` (the
+    running sum), ``c`` (the error carried so far, subtracted from the next increment) and
+    ``dx``: ``x`` then drifts by O(ε) over a run instead of O(√n·ε) for n steps.
+
+    Why: in float32 a state advanced by ~15 000 small increments (5 s at 3 substeps per ms)
+    loses their low bits at each addition; the slow positions (z_s) drift most.  Measured, 256
+    paper24-like sets, float32 against float64, 5 s: RMS z_s 1.1e-6 off on road (25) and
+    7.9e-6 on a bump, the other RMS metrics ≤ 7.5e-7, before this.  XLA does not reassociate
+    floating-point arithmetic (no fast-math), so ``(s − x) − y`` is not simplified to 0.
+    """
+    tm = jax.tree_util.tree_map
+    y = tm(lambda d, e: d - e, dx, c)
+    s = tm(lambda a, b: a + b, x, y)
+    return s, tm(lambda a, b, d: (a - b) - d, s, x, y)
 
 
 #: γ of ROS2: 1 + 1/√2 makes the method L-stable.

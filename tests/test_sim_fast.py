@@ -224,11 +224,12 @@ def test_small_groups_with_unrolled_stages_match_a_large_group(plant, road):
 
 
 def test_float32_path_matches_float64(plant, road):
-    """``dtype="float32"`` integrates the RK4 members in single precision: on road (25) its RMS
-    metrics stay within 1e-6 of the float64 default, rms_zs within 2e-6 (measured here, 2 s:
-    1.6e-7 rms_accel, 5.9e-7 rms_zs; at 5 s over 2048 sets 2.3e-7 and 1.2e-6), its peaks
-    within 5e-5 (measured up to 1.3e-5, max_voltage of paper26 at 12 substeps); it does differ
-    (the option is in effect); a stiff member on the ROS2 path is the float64 one."""
+    """``dtype="float32"`` integrates the RK4 members in single precision, the state summed
+    with Kahan's compensation: on road (25) its RMS metrics stay within 5e-7 of the float64
+    default, max |F_a|, max deflection and peak acceleration within 1e-6, max voltage within
+    5e-5 (measured here, 2 s: rms_zs 2.4e-7, max deflection 5.2e-8, max force 1.9e-7, max
+    voltage 1.4e-5; without the compensation 6.7e-7, 2.8e-6, 2.7e-6 and 8.0e-6); it does
+    differ (the option is in effect); a stiff member on the ROS2 path is the float64 one."""
     K = np.concatenate([_bench_like(6), js.load_gains("paper26")[None], js.load_gains("paper27")[None]])
     assert solver_histogram(plant, K) == {"rk4x3": 6, "rk4x12": 1, f"ros2x{ROSENBROCK_SUBSTEPS}": 1}
     ref = js.simulate_batch(plant, K, road, duration=2.0)
@@ -239,12 +240,34 @@ def test_float32_path_matches_float64(plant, road):
                 "max_force", "max_voltage"):
         a, b = np.asarray(getattr(fast, key)), np.asarray(getattr(ref, key))
         diff[key] = np.abs(a / b - 1)
-        tol = 2e-6 if key == "rms_zs" else 1e-6 if key.startswith(("rms", "wk")) else 5e-5
+        tol = 5e-7 if key.startswith(("rms", "wk")) else 5e-5 if key == "max_voltage" else 1e-6
         assert np.all(diff[key] <= tol), (key, diff[key])
     assert max(float(np.max(d[:-1])) for d in diff.values()) > 1e-9  # single precision is in effect
     assert all(float(d[-1]) == 0.0 for d in diff.values())  # ROS2 stays float64
     with pytest.raises(js.InputError):
         js.simulate_batch(plant, K[:1], road, duration=0.1, dtype="float16")
+
+
+def test_compensated_add_keeps_a_float32_sum_to_its_rounding():
+    """Kahan's sum of 20 000 float32 increments (a state advanced over a run) stays within a
+    few ulps of the exact sum, where plain float32 addition drifts by far more: the reason the
+    float32 path carries a compensation."""
+    from jaxsusp.solvers import compensated_add
+
+    rng = np.random.default_rng(0)
+    dx = (1e-4 * (1 + 0.1 * rng.standard_normal(20_000))).astype(np.float32)
+    exact = 0.1 + np.sum(dx.astype(np.float64))
+
+    def run(compensate):
+        def body(carry, d):
+            x, c = carry
+            return (compensated_add(x, c, d) if compensate else (x + d, c)), None
+        start = (jnp.float32(0.1), jnp.float32(0.0))
+        return float(jax.lax.scan(body, start, jnp.asarray(dx))[0][0])
+
+    ulp = float(np.spacing(np.float32(exact)))
+    assert abs(run(True) - exact) <= 2 * ulp
+    assert abs(run(False) - exact) > 10 * ulp  # measured: 34 ulps
 
 
 def test_crossing_refinement_is_per_member(plant, road, reference):
