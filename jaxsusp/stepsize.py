@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 
+import jax
 import numpy as np
 
 from .model import input_matrix, membership, state_matrix
@@ -91,16 +92,44 @@ def closed_loop_eigenvalues(p: PlantParams, K: np.ndarray, n_f: int = 3) -> np.n
     of that batch's whole simulation in float64 and 12 % in float32).
     """
     K = np.asarray(K, dtype=float)
-    B2 = np.asarray(input_matrix(p))
+    B2, frozen = _frozen_loops(p, n_f)
     loops, opens = [], []
-    for f in np.linspace(float(p.fmin), float(p.fmax), n_f):
-        A = np.asarray(state_matrix(p, f))
-        h1 = float(membership(p, f))
+    for A, h1, open_eig in frozen:
         Kh = h1 * K[..., 0, :] + (1.0 - h1) * K[..., 1, :]
         loops.append(A + B2 * Kh[..., None, :])
-        opens.append(np.broadcast_to(np.linalg.eigvals(A), K.shape[:-2] + (6,)))
+        opens.append(np.broadcast_to(open_eig, K.shape[:-2] + (6,)))
     closed = _eigvals(np.stack(loops))
     return np.concatenate([e for pair in zip(closed, opens) for e in pair], axis=-1)
+
+
+_FROZEN: dict = {}  # (the plant's values, n_f) → _frozen_loops' answer
+_FROZEN_MAX = 64
+
+
+def _frozen_loops(p: PlantParams, n_f: int):
+    """(B2, [(A(f), h1(f), eigenvalues of A(f))] for f on ``n_f`` points of [f_min, f_max]),
+    kept per plant: they do not depend on the gains.  Why: built by :mod:`jaxsusp.model`'s
+    JAX arithmetic, they cost about 24 ms of each search generation's simulation call (7
+    plants × 3 f; cProfile, 24 designs on ``train``), the same every generation.  A plant
+    whose values are not plain numbers (a stack, a tracer) is computed, not kept."""
+    try:
+        key = (tuple(float(v) for v in jax.tree_util.tree_leaves(p)), int(n_f))
+    except TypeError:  # not scalars: no key
+        key = None
+    hit = _FROZEN.get(key) if key is not None else None
+    if hit is None:
+        terms = []
+        for f in np.linspace(float(p.fmin), float(p.fmax), n_f):
+            A = np.asarray(state_matrix(p, f))
+            terms.append((A, float(membership(p, f)), np.linalg.eigvals(A)))
+        hit = (np.asarray(input_matrix(p)), terms)
+        for a in (hit[0], *(a for t in terms for a in (t[0], t[2]))):
+            a.setflags(write=False)  # shared by every later call
+        if key is not None:
+            if len(_FROZEN) >= _FROZEN_MAX:
+                _FROZEN.clear()
+            _FROZEN[key] = hit
+    return hit
 
 
 #: Stacks of at least this many matrices are split over threads (numpy's LAPACK loop

@@ -201,6 +201,21 @@ def test_step_size_spectra_equal_one_eigenvalue_problem_per_matrix(n, monkeypatc
                                rtol=1e-12, atol=1e-9)
 
 
+def test_step_size_spectra_are_each_plants_own_after_the_first_call():
+    """The gain-free part of the spectra is kept per plant: a second call for the same plant
+    reuses it, and another plant (or the same plant again after it) gets its own."""
+    from jaxsusp import stepsize
+
+    K = js.load_gains("paper24")[None] * np.array([1.0, 1.05])[:, None, None]
+    plants = [js.plant_params(), js.plant_params(ms=300.0, tau=2e-3), js.plant_params()]
+    for p in plants:
+        got = stepsize.closed_loop_eigenvalues(p, K)
+        np.testing.assert_allclose(np.sort_complex(got.reshape(2, 6, 6)),
+                                   np.sort_complex(_direct_spectra(p, K).reshape(2, 6, 6)), rtol=1e-12, atol=1e-9)
+    assert stepsize._frozen_loops(plants[0], 3) is stepsize._frozen_loops(plants[2], 3)
+    assert stepsize._frozen_loops(plants[1], 3) is not stepsize._frozen_loops(plants[0], 3)
+
+
 def test_threaded_spectra_in_a_forked_child():
     """A child forked after the parent split a stack over threads gets its own threads (the
     parent's are not in it) and the same eigenvalues."""
