@@ -39,7 +39,7 @@ from .errors import ConfigurationError
 #: The XLA flag that sets the CPU host device count.
 HOST_DEVICE_FLAG = "--xla_force_host_platform_device_count"
 #: XLA's tuning flags.  ``--xla_cpu_prefer_vector_width``: code for 512-bit vectors where the
-#: CPU has them (a preference: narrower CPUs keep theirs).  Measured on this AVX-512 machine,
+#: CPU has them (a preference: narrower CPUs keep theirs).  Measured on an AVX-512 machine,
 #: 5 s road, paper24 ± 5 %, two pairs each: 4096 gain sets 3999 and 3856 against 3860 and
 #: 3730 design-sims/s, 256 sets 1894 and 2156 against 1780 and 1872; the metrics bit for bit
 #: the same (300 sets on iso-C:4@8); the batched LMI design within the noise (47.6 and 46.4

@@ -279,7 +279,7 @@ def simulate_batch(
     (max_voltage; 2.3e-5 for paper26-like sets at 12 substeps, 2 s); on a bump road rms_zs
     differed by 7.0e-6 (the compensation did not change it), hence not the default.
     Throughput: 4096 sets on road (25), 5 s, 3186–3351 against 1763–1794 design-sims/s in
-    float64 (this machine, AVX2, two interleaved rounds).
+    float64 (2 cores of an AVX2 AMD EPYC, 2026-12-22, two interleaved rounds).
     """
     require_x64()
     K = np.asarray(K, dtype=float)
