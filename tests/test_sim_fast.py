@@ -256,7 +256,7 @@ def test_compensated_add_keeps_a_float32_sum_to_its_rounding():
 
     rng = np.random.default_rng(0)
     dx = (1e-4 * (1 + 0.1 * rng.standard_normal(20_000))).astype(np.float32)
-    exact = 0.1 + np.sum(dx.astype(np.float64))
+    exact = float(np.float32(0.1)) + np.sum(dx.astype(np.float64))  # from the scan's own start
 
     def run(compensate):
         def body(carry, d):
