@@ -155,9 +155,9 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
         return out + t * jnp.where(two, phi_change(fpart[3], [G[1]], d, alphas),
                                    alphas * d[-1])
 
-    def t_start(fv, fg, bg, bH, two):
-        """t₀ minimising the Newton decrement of t·f₀ + barrier (Boyd & Vandenberghe 11.3.1)."""
-        a, b = newton_step(bH, fg), newton_step(bH, bg)
+    def t_start(fv, fg, a, b, two):
+        """t₀ minimising the Newton decrement of t·f₀ + barrier (Boyd & Vandenberghe 11.3.1),
+        from a = −H⁻¹∇f₀ and b = −H⁻¹∇(barrier)."""
         t0 = jnp.clip(-(fg @ b) / jnp.minimum(fg @ a, -1e-300), 1e-6, 1e6)
         t0 = jnp.where(jnp.isfinite(t0), t0, 1.0)
         # ... but, for a linear f₀, no smaller than a start gap m/t₀ of t0_gap·(1 + |f₀|): at
@@ -177,9 +177,13 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
         R = jnp.where(two, R2, R1)
         fpart, (bg, bH, ok, Ws) = parts(z, two, R)
         fv, fg, fH = fpart[:3]
-        t = jnp.where(fresh, t_start(fv, fg, bg, bH, two), t)
-        if G is None:  # H does not depend on t: one factorisation for both t (d = t·a + b)
-            ab = newton_step(bH, jnp.stack([fg, bg], 1))
+        # One factorisation of the barrier's Hessian serves t₀ and, for a linear f₀ (whose
+        # Hessian is 0), the Newton step at every t (d = t·a + b).  XLA did not merge the
+        # factorisations of the same matrix that t_start made apart: stage 1 ran 9 Cholesky
+        # factorisations per Newton step, 7 with this.
+        ab = newton_step(bH, jnp.stack([fg, bg], 1))
+        t = jnp.where(fresh, t_start(fv, fg, ab[:, 0], ab[:, 1], two), t)
+        if G is None:
             step = lambda t: t * ab[:, 0] + ab[:, 1]  # noqa: E731
         else:
             step = lambda t: newton_step(t * fH + bH, t * fg + bg)  # noqa: E731
