@@ -202,6 +202,17 @@ def simulate_scenarios(sset: ScenarioSet, K, eps=1.0, dt: float = DEFAULT_DT,
     return simulate_batch(plants, np.asarray(K, float), roads, durations, dt, paired=True, stiff=stiff, eps=eps)
 
 
+def simulate_controller(sset: ScenarioSet, ctrl, dt: float = DEFAULT_DT) -> Metrics:
+    """Metrics of one controller ``ctrl`` (passive, skyhook, a gain set: any
+    :class:`~jaxsusp.controllers.Controller`) on every scenario: arrays of shape (S,), each
+    scenario's as :func:`jaxsusp.simulate.simulate` gives it alone, to rounding
+    (:func:`jaxsusp.simulate.simulate_paired`: the scenarios in one batched call)."""
+    from .simulate import simulate_paired
+
+    plants, roads, durations = _stacked(sset)
+    return simulate_paired(plants, ctrl, roads, durations, dt)
+
+
 def prepare_scenarios(sset: ScenarioSet, sizes=(1,), dt: float = DEFAULT_DT, methods=("rk4", "ros2")) -> None:
     """Load the programs :func:`simulate_scenarios` runs for up to ``sizes`` gain sets on
     ``methods`` without running them (:func:`jaxsusp.simulate.prepare_batch`)."""

@@ -48,7 +48,7 @@ from .routes import (ADAPTIVE, FLAGGED, REFINE, REFINE_BELOW, RK4_SUBSTEP_LIMIT,
 from .solvers import RK4, Rosenbrock
 from .stepsize import LADDER
 
-__all__ = ["simulate", "simulate_batch", "prepare_batch", "substeps_of", "solver_histogram", "Trajectory"]
+__all__ = ["simulate", "simulate_paired", "simulate_batch", "prepare_batch", "substeps_of", "solver_histogram", "Trajectory"]
 
 @partial(jax.jit, static_argnames=("solver", "n_steps", "dt", "record"))
 def _run_one(p, ctrl, road, solver, n_steps, dt, record):
@@ -83,6 +83,56 @@ def simulate(
     leaves = programs.call(_run_one, dict(p=p, ctrl=ctrl, road=road),
                            dict(solver=solver, n_steps=n, dt=float(dt), record=False), "simulate_one")
     return Metrics(*leaves), None
+
+
+@partial(jax.jit, static_argnames=("solver", "n_steps", "dt"))
+def _run_paired(p, ctrl, road, n_observed, solver, n_steps, dt):
+    def one(p, road, n_obs):
+        return rollout(p, ctrl, road, solver, MetricsObserver(dt), n_steps, dt, n_observed=n_obs)[0]
+
+    return jax.vmap(one, axis_name="scenarios")(p, road, n_observed)
+
+
+def simulate_paired(
+    p: PlantParams,
+    ctrl: Controller,
+    road: Road,
+    duration: float | Float[Array, " S"] = 5.0,
+    dt: float = DEFAULT_DT,
+) -> Metrics:
+    """One controller on S paired scenarios: the s-th plant of ``p`` on the s-th road of
+    ``road`` (both stacked along a leading axis S), each observed over its own horizon [s]
+    (``duration``: one number or one per scenario; all run to the longest).
+
+    Returns :class:`Metrics` of arrays ``(S,)``, each scenario's those :func:`simulate` gives
+    it alone, to rounding: it takes the integrator :func:`simulate` picks for its plant, and
+    the scenarios whose integrators agree run in one call (an unstable closed loop is flagged
+    ``FLAG_UNSTABLE``, not integrated).  The roads are read off their
+    :class:`~jaxsusp.rollout.RoadTable` (kept across calls), as in :func:`simulate_batch`.
+    """
+    require_x64()
+    n, observed = _horizon(p, road, duration, dt, paired=True)
+    size = leading(p)
+
+    def take(tree, idx):
+        return jax.tree_util.tree_map(lambda a: jnp.asarray(a)[idx], tree)
+
+    sub = np.array([substeps_of(take(p, s), ctrl, dt) for s in range(size)])
+    route = route_of(sub, "implicit")
+    # read off the scenarios' road tables (the phasors of 200-sinusoid roads cost several
+    # times the closed loop), one device's copy: the call is not sharded
+    table = _road_for(road, n, dt, True)
+    if isinstance(table, RoadTable):
+        table = jax.tree_util.tree_map(lambda a: a.addressable_shards[0].data, table)
+    out = [np.array(v) for v in flagged_metrics((size,), np.where(sub < 0, FLAG_UNSTABLE, 0))]
+    for r in np.unique(route[sub >= 0]):
+        idx = np.flatnonzero((route == r) & (sub >= 0))
+        leaves = programs.call(
+            _run_paired, dict(p=take(p, idx), ctrl=ctrl, road=take(table, idx), n_observed=observed[idx]),
+            dict(solver=solver_for(int(r), ("scenarios",)), n_steps=n, dt=float(dt)), "simulate_paired")
+        for field, arr in zip(out, leaves):
+            field[idx] = np.asarray(arr)
+    return Metrics(*out)
 
 
 #: The smallest padded group.  Measured on the 7 train scenarios (paper24-like sets, 3

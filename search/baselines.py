@@ -9,7 +9,6 @@ the worst saturation and certificate violation, and whether every envelope const
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 
 from jaxsusp.controllers import PRESETS, Passive, Skyhook, load_gains
@@ -41,12 +40,12 @@ def _summary(m, j: int, sset, envelope: Envelope, margins: np.ndarray) -> dict:
 def ideal_force_summary(ctrl, setup: EvalSetup) -> dict:
     """Summary of an ideal-force baseline (no voltage: saturation 0, certificate not applicable)."""
     from jaxsusp.metrics import Metrics
-    from jaxsusp.simulate import simulate
+    from jaxsusp.scenarios import simulate_controller
 
     sset = setup.scenario_set()
-    runs = [simulate(sc.params(), ctrl, sc.road.build(), sc.duration, setup.dt)[0] for sc in sset]
-    runs = jax.device_get(runs)  # one transfer, not one per number (2.2 s a search, before)
-    m = Metrics(*(np.array([[float(getattr(r, f))] for r in runs]) for f in Metrics._fields))
+    # all scenarios in one call: one per scenario and controller cost the search 2.6 s
+    m = simulate_controller(sset, ctrl, setup.dt)
+    m = Metrics(*(np.asarray(v)[:, None] for v in m))  # (S, 1): one member
     return _summary(m, 0, sset, setup.envelope, envelope_margins(m, sset, setup.envelope))
 
 

@@ -9,9 +9,9 @@ import pytest
 from scipy.integrate import quad
 
 import jaxsusp as js
-from jaxsusp.metrics import FLAG_TYRE_LIFT
+from jaxsusp.metrics import FLAG_TYRE_LIFT, FLAG_UNSTABLE
 from jaxsusp.reference import reference_simulate
-from jaxsusp.scenarios import PRESET_SETS, load_scenarios, preset, simulate_scenarios
+from jaxsusp.scenarios import PRESET_SETS, load_scenarios, preset, simulate_controller, simulate_scenarios
 
 
 def test_presets_cover_the_envelope_with_disjoint_seeds():
@@ -64,6 +64,31 @@ def test_scenario_batch_pairs_each_plant_with_its_road():
             solo, _ = js.simulate(sc.params(), js.FuzzyPDC(K[j], 0.516), sc.road.build(), sc.duration)
             for name in ("wk_rms_accel", "rms_accel", "cert_violation", "peak_tyre_load"):
                 assert m.__getattribute__(name)[s, j] == pytest.approx(float(getattr(solo, name)), rel=1e-12)
+
+
+@pytest.mark.parametrize("name", ["passive", "skyhook", "pdc", "unstable"])
+def test_one_controller_on_a_scenario_set_equals_each_scenario_alone(name):
+    """simulate_controller runs the set in one batched call, read off road tables: each
+    scenario's metrics and flags are simulate()'s on its own plant and phasor road."""
+    K = js.load_gains("paper24")
+    unstable = K.copy()
+    unstable[:, 4] = 2.0  # positive force feedback: an eigenvalue in the right half plane
+    ctrl = {"passive": js.Passive(), "skyhook": js.Skyhook(), "pdc": js.FuzzyPDC(K, 0.516),
+            "unstable": js.FuzzyPDC(unstable, 0.516)}[name]
+    sset = load_scenarios_inline([("paper", 1.0, {"ms": 370.0}), ("iso-B:1@20", 1.0, {}), ("bump:0.05:3@6", 0.5, {"ms": 240.0})])
+    m = simulate_controller(sset, ctrl)
+    assert m.rms_accel.shape == (3,)
+    for s, sc in enumerate(sset):
+        solo, _ = js.simulate(sc.params(), ctrl, sc.road.build(), sc.duration)
+        assert int(m.flags[s]) == int(solo.flags) and bool(m.valid[s]) == bool(solo.valid)
+        for field in ("wk_rms_accel", "rms_accel", "rms_tyre_ratio", "max_deflection", "peak_tyre_load"):
+            want = float(getattr(solo, field))
+            if name == "unstable":
+                assert math.isnan(want) and math.isnan(m.__getattribute__(field)[s])
+            else:
+                assert m.__getattribute__(field)[s] == pytest.approx(want, rel=1e-12)
+    if name == "unstable":
+        assert np.all(m.flags == FLAG_UNSTABLE)
 
 
 def load_scenarios_inline(items):
