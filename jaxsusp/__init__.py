@@ -14,7 +14,7 @@ from .errors import ConfigurationError, InputError, JaxsuspError, SolverError
 from .metrics import Metrics
 from .params import PlantParams, plant_params
 from .roads import Road, bump_road, iso8608_road, make_road, paper_road, parse_road, stack_roads
-from .simulate import simulate, simulate_batch
+from .simulate import simulate, simulate_batch, simulate_paired
 
 __version__ = "0.2.0"
 __all__ = [
@@ -22,5 +22,5 @@ __all__ = [
     "Skyhook", "ValveController", "load_gains", "make_controller", "ConfigurationError",
     "InputError", "JaxsuspError", "SolverError", "Metrics", "PlantParams", "plant_params", "Road",
     "bump_road", "iso8608_road", "make_road", "paper_road", "parse_road", "stack_roads",
-    "simulate", "simulate_batch",
+    "simulate", "simulate_batch", "simulate_paired",
 ]

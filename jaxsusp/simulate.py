@@ -111,6 +111,9 @@ def simulate_paired(
     :class:`~jaxsusp.rollout.RoadTable` (kept across calls), as in :func:`simulate_batch`.
     """
     require_x64()
+    if leading(p) is None or leading(road) is None:
+        raise InputError("simulate_paired needs plants and roads stacked along a leading axis "
+                         "(jaxsusp.params.stack_params, jaxsusp.roads.stack_roads)")
     n, observed = _horizon(p, road, duration, dt, paired=True)
     size = leading(p)
 

@@ -43,7 +43,8 @@ def ideal_force_summary(ctrl, setup: EvalSetup) -> dict:
     from jaxsusp.scenarios import simulate_controller
 
     sset = setup.scenario_set()
-    # all scenarios in one call: one per scenario and controller cost the search 2.6 s
+    # all scenarios in one call: with one call per scenario and controller the baselines of
+    # both sets took 1.91-1.92 s against 0.57-0.61 s (2-core CPU, 2026-12-22)
     m = simulate_controller(sset, ctrl, setup.dt)
     m = Metrics(*(np.asarray(v)[:, None] for v in m))  # (S, 1): one member
     return _summary(m, 0, sset, setup.envelope, envelope_margins(m, sset, setup.envelope))

@@ -91,6 +91,11 @@ def test_one_controller_on_a_scenario_set_equals_each_scenario_alone(name):
         assert np.all(m.flags == FLAG_UNSTABLE)
 
 
+def test_paired_simulation_refuses_unstacked_scenarios():
+    with pytest.raises(js.InputError, match="stacked along a leading axis"):
+        js.simulate_paired(js.plant_params(), js.Passive(), js.paper_road(), 1.0)
+
+
 def load_scenarios_inline(items):
     from jaxsusp.scenarios import ScenarioSet, scenario
 
