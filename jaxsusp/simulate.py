@@ -42,6 +42,7 @@ from .metrics import (
 )
 from .params import PlantParams
 from .roads import Road
+from .dynamics import Sample
 from .rollout import RoadTable, Trajectory, road_table, rollout
 from .routes import (ADAPTIVE, FLAGGED, REFINE, REFINE_BELOW, RK4_SUBSTEP_LIMIT, ROS2, ROSENBROCK_SUBSTEPS,
                      batch_substeps, leading, route_of, solver_for, solver_histogram, substeps_of)
@@ -78,11 +79,18 @@ def simulate(
         return flagged_metrics((), FLAG_UNSTABLE), None
     explicit = substeps is not None and sub > 0
     solver = RK4(sub) if explicit else solver_for(int(route_of(np.array([sub]), "implicit")[0]))
-    if record:
-        return _run_one(p, ctrl, road, solver, n, float(dt), True)
     leaves = programs.call(_run_one, dict(p=p, ctrl=ctrl, road=road),
-                           dict(solver=solver, n_steps=n, dt=float(dt), record=False), "simulate_one")
-    return Metrics(*leaves), None
+                           dict(solver=solver, n_steps=n, dt=float(dt), record=bool(record)), "simulate_one")
+    if not record:
+        return Metrics(*leaves), None
+    # the stored program gives leaves: (Metrics, Trajectory) again.  Why stored: a new process
+    # traced each recorded run again, 0.36–0.73 s of a 5 s run's 0.1 s (4 controllers, 1.72 s)
+    return jax.tree_util.tree_unflatten(_RECORDED, leaves)
+
+
+#: The tree of a recorded run's output, (Metrics, Trajectory with its Sample).
+_RECORDED = jax.tree_util.tree_structure(
+    (Metrics(*[0] * len(Metrics._fields)), Trajectory(0, 0, Sample(*[0] * len(Sample._fields)))))
 
 
 @partial(jax.jit, static_argnames=("solver", "n_steps", "dt"))

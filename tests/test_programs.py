@@ -87,6 +87,23 @@ def test_simulation_from_stored_programs_is_the_same(store, plant, road):
         np.testing.assert_array_equal(a, c)
 
 
+def test_a_recorded_run_from_a_stored_program_is_the_same(store, plant, road):
+    """simulate(record=True) through a stored program (loaded again, as a new process would)
+    gives the metrics and the trajectory of the function run directly, bit for bit."""
+    ctrl = js.FuzzyPDC(js.load_gains("paper24"), 0.516)
+    js.simulate(plant, ctrl, road, 0.5, record=True)
+    assert sorted(store.glob("simulate_one-*.jaxexport"))
+    programs._memo.clear()
+    m, tr = js.simulate(plant, ctrl, road, 0.5, record=True)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(programs.ENV, "off")
+        m0, tr0 = js.simulate(plant, ctrl, road, 0.5, record=True)
+    assert type(m) is type(m0) and type(tr) is type(tr0) and type(tr.sample) is type(tr0.sample)
+    assert tr.x.shape == (500, 6) and tr.t.shape == (500,)
+    for a, b in zip(jax.tree_util.tree_leaves((m, tr)), jax.tree_util.tree_leaves((m0, tr0))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 @pytest.fixture
 def no_compiling(monkeypatch):
     """After this fixture's ``arm()``, any XLA compilation (or compilation-cache read) in this
