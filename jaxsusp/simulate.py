@@ -35,6 +35,7 @@ from jaxtyping import Array, Float
 from . import programs
 from .config import require_x64
 from .controllers import Controller, FuzzyPDC
+from .dynamics import Sample
 from .errors import InputError
 from .metrics import (
     DEFAULT_DT, FLAG_NONFINITE, FLAG_TOO_STIFF, FLAG_UNSTABLE, Metrics, MetricsObserver,
@@ -42,7 +43,6 @@ from .metrics import (
 )
 from .params import PlantParams
 from .roads import Road
-from .dynamics import Sample
 from .rollout import RoadTable, Trajectory, road_table, rollout
 from .routes import (ADAPTIVE, FLAGGED, REFINE, REFINE_BELOW, RK4_SUBSTEP_LIMIT, ROS2, ROSENBROCK_SUBSTEPS,
                      batch_substeps, leading, route_of, solver_for, solver_histogram, substeps_of)
@@ -84,7 +84,8 @@ def simulate(
     if not record:
         return Metrics(*leaves), None
     # the stored program gives leaves: (Metrics, Trajectory) again.  Why stored: a new process
-    # traced each recorded run again, 0.36–0.73 s of a 5 s run's 0.1 s (4 controllers, 1.72 s)
+    # traced each recorded run again (four 5 s runs in a new process: 1.56–1.66 s, against
+    # 0.98 s loaded; 2-core CPU, 2026-12-22)
     return jax.tree_util.tree_unflatten(_RECORDED, leaves)
 
 

@@ -89,6 +89,11 @@ def test_one_controller_on_a_scenario_set_equals_each_scenario_alone(name):
                 assert m.__getattribute__(field)[s] == pytest.approx(want, rel=1e-12)
     if name == "unstable":
         assert np.all(m.flags == FLAG_UNSTABLE)
+    else:  # and an independent method: scipy's DOP853 on the laden paper-road scenario
+        sc = sset.scenarios[0]
+        kind = {"passive": "passive", "skyhook": "skyhook", "pdc": "fuzzy"}[name]
+        ref, _ = reference_simulate(sc.params(), kind, K if kind == "fuzzy" else None, sc.road.build(), sc.duration)
+        assert m.rms_accel[0] == pytest.approx(ref["rms_accel"], rel=1e-6)
 
 
 def test_paired_simulation_refuses_unstacked_scenarios():
