@@ -298,3 +298,34 @@ def test_checkpoints_load_or_refuse(data):
             except InputError:
                 continue
             assert isinstance(state, dict) and state["version"] in (1, 2)
+
+
+_NUMPY_LEAVES = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(-2**40, 2**40), st.booleans(), st.none(),
+    st.text(max_size=4),
+    st.floats(allow_nan=True, width=64).map(np.float64), st.floats(allow_nan=True, width=32).map(np.float32),
+    st.integers(-2**40, 2**40).map(np.int64), st.booleans().map(np.bool_),
+    st.lists(st.floats(allow_nan=True), max_size=4).map(np.array),
+    st.lists(st.integers(-9, 9), min_size=12, max_size=12).map(lambda v: np.array(v, float).reshape(2, 6)),
+)
+_NUMPY_STATES = st.recursive(
+    _NUMPY_LEAVES,
+    lambda kids: st.lists(kids, max_size=3) | st.lists(kids, max_size=3).map(tuple)
+    | st.dictionaries(st.text(max_size=4), kids, max_size=3), max_leaves=12)
+
+
+@SETTINGS
+@given(state=st.dictionaries(st.text(max_size=6), _NUMPY_STATES, max_size=4))
+def test_a_checkpoint_is_the_json_of_its_plain_copy(state):
+    """save_checkpoint writes numpy arrays and scalars through json's hook, without the plain
+    copy: the file must be that copy's JSON, byte for byte (float32, int64, bool_, NaN, arrays,
+    tuples), and read back as it."""
+    from search.checkpoint import CHECKPOINT, CHECKPOINT_VERSION, _plain, save_checkpoint
+
+    state.pop("version", None)
+    with tempfile.TemporaryDirectory() as tmp:
+        save_checkpoint(tmp, state)
+        text = (Path(tmp) / CHECKPOINT).read_text()
+    expected = json.dumps({"version": CHECKPOINT_VERSION, **_plain(state)}) + "\n"
+    assert text == expected
+    assert json.dumps(json.loads(text)) + "\n" == expected
