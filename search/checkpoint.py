@@ -27,41 +27,27 @@ CHECKPOINT_VERSION = 2
 _KEYS = ("version", "config", "records", "generation", "algorithm")
 
 
-def _plain(v):
-    """JSON-ready copy: arrays to lists, numpy scalars to Python (NaN/inf kept: Python's json
-    writes and reads them back exactly)."""
-    if isinstance(v, dict):
-        return {k: _plain(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
-    return _numpy_to_python(v)
+def _json_default(v):
+    """``json.dumps``'s hook for what it cannot write itself: an array as a list, a numpy
+    scalar as a Python one (NaN/inf kept: Python's json writes and reads them back exactly).
 
-
-def _numpy_to_python(v):
-    """An array as a list, a numpy scalar as a Python one; anything else as it is."""
+    Through the hook, not a plain copy made first: a search rewrites its checkpoint after
+    every generation with every record so far (2520 records, 4.1 MB: 0.094–0.097 s against
+    0.138–0.150 s with the copy, the same bytes)."""
     if isinstance(v, np.ndarray):
         return v.tolist()
     if isinstance(v, np.generic):
         return v.item()
-    return v
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
 
 
-def _json_default(v):
-    """``json.dumps``'s hook for what it cannot write itself: arrays and numpy scalars."""
-    out = _numpy_to_python(v)
-    if out is v:
-        raise TypeError(f"not JSON serialisable: {type(v).__name__}")
-    return out
+def _dumps(payload: dict) -> str:
+    return json.dumps(payload, default=_json_default) + "\n"
 
 
 def save_checkpoint(run_dir: str | Path, state: dict) -> Path:
-    """Write ``state`` (config, records, generation, algorithm: all data) atomically.
-
-    The same text as ``json.dumps`` of its :func:`_plain` copy, written without that copy: a
-    search rewrites its checkpoint after every generation, with every record so far (2520
-    records, 4.1 MB: 0.089 s against 0.145 s)."""
-    payload = {"version": CHECKPOINT_VERSION, **state}
-    return write_atomic(Path(run_dir) / CHECKPOINT, json.dumps(payload, default=_json_default) + "\n")
+    """Write ``state`` (config, records, generation, algorithm: all data) atomically."""
+    return write_atomic(Path(run_dir) / CHECKPOINT, _dumps({"version": CHECKPOINT_VERSION, **state}))
 
 
 def load_checkpoint(run_dir: str | Path) -> dict:
@@ -85,8 +71,8 @@ GRID_CHECKPOINT_VERSION = 1
 
 def save_grid_checkpoint(run_dir: str | Path, config: dict, records: list[dict]) -> Path:
     """A grid's configuration and the records of the cells done so far, atomically (data)."""
-    payload = {"version": GRID_CHECKPOINT_VERSION, "config": _plain(config), "records": _plain(records)}
-    return write_atomic(Path(run_dir) / GRID_CHECKPOINT, json.dumps(payload) + "\n")
+    payload = {"version": GRID_CHECKPOINT_VERSION, "config": config, "records": records}
+    return write_atomic(Path(run_dir) / GRID_CHECKPOINT, _dumps(payload))
 
 
 def load_grid_checkpoint(run_dir: str | Path) -> dict:

@@ -317,15 +317,27 @@ _NUMPY_STATES = st.recursive(
 @SETTINGS
 @given(state=st.dictionaries(st.text(max_size=6), _NUMPY_STATES, max_size=4))
 def test_a_checkpoint_is_the_json_of_its_plain_copy(state):
-    """save_checkpoint writes numpy arrays and scalars through json's hook, without the plain
-    copy: the file must be that copy's JSON, byte for byte (float32, int64, bool_, NaN, arrays,
-    tuples), and read back as it."""
-    from search.checkpoint import CHECKPOINT, CHECKPOINT_VERSION, _plain, save_checkpoint
+    """Both checkpoints write numpy arrays and scalars through json's hook: each file must be
+    the JSON of a plain copy of its state made here (arrays to lists, numpy scalars to Python
+    ones), byte for byte (float32, int64, bool_, NaN, arrays, tuples), and read back as it."""
+    from search.checkpoint import (CHECKPOINT, CHECKPOINT_VERSION, GRID_CHECKPOINT, GRID_CHECKPOINT_VERSION,
+                                   save_checkpoint, save_grid_checkpoint)
+
+    def plain(v):
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        return v.tolist() if isinstance(v, (np.ndarray, np.generic)) else v
 
     state.pop("version", None)
+    records = list(state.values())
     with tempfile.TemporaryDirectory() as tmp:
         save_checkpoint(tmp, state)
-        text = (Path(tmp) / CHECKPOINT).read_text()
-    expected = json.dumps({"version": CHECKPOINT_VERSION, **_plain(state)}) + "\n"
-    assert text == expected
-    assert json.dumps(json.loads(text)) + "\n" == expected
+        save_grid_checkpoint(tmp, state, records)
+        written = [(Path(tmp) / name).read_text() for name in (CHECKPOINT, GRID_CHECKPOINT)]
+    expected = [json.dumps({"version": CHECKPOINT_VERSION, **plain(state)}) + "\n",
+                json.dumps({"version": GRID_CHECKPOINT_VERSION, "config": plain(state),
+                            "records": plain(records)}) + "\n"]
+    assert written == expected
+    assert [json.dumps(json.loads(t)) + "\n" for t in written] == expected
