@@ -48,22 +48,11 @@ def _command_name(argv: list[str]) -> str | None:
 def emit(result: dict, as_json: bool, text: str | None = None) -> None:
     """Print ``result`` as one JSON object, or ``text`` (default: key = value lines)."""
     if as_json:
-        print(json.dumps(result, allow_nan=False, default=_jsonable))
+        from .io import json_default
+
+        print(json.dumps(result, allow_nan=False, default=json_default))
     else:
         print(text if text is not None else "\n".join(f"{k} = {v}" for k, v in result.items()))
-
-
-def _jsonable(v):
-    try:
-        import numpy as np
-
-        if isinstance(v, np.generic):
-            return v.item()
-        if isinstance(v, np.ndarray):
-            return v.tolist()
-    except ImportError:  # pragma: no cover
-        pass
-    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -56,6 +56,17 @@ def write_atomic(path: str | Path, data: bytes | str) -> Path:
     return path
 
 
+def json_default(v):
+    """``json.dumps``'s ``default`` hook for what it cannot write itself: an array as a list, a
+    numpy scalar as a Python one (NaN/inf kept as they are: Python's json writes and reads them
+    back exactly); anything else is a TypeError."""
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
+
+
 def nan_to_none(v):
     """``v`` with every non-finite float (nested in dicts, lists, arrays) replaced by None."""
     if isinstance(v, dict):

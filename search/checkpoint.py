@@ -20,29 +20,19 @@ from pathlib import Path
 import numpy as np
 
 from jaxsusp.errors import InputError
-from jaxsusp.io import nan_to_none, read_checkpoint, write_atomic, write_csv, write_json  # noqa: F401 (re-exported)
+from jaxsusp.io import (json_default, nan_to_none, read_checkpoint, write_atomic, write_csv,  # noqa: F401 (re-exported)
+                        write_json)
 
 CHECKPOINT = "checkpoint.json"
 CHECKPOINT_VERSION = 2
 _KEYS = ("version", "config", "records", "generation", "algorithm")
 
 
-def _json_default(v):
-    """``json.dumps``'s hook for what it cannot write itself: an array as a list, a numpy
-    scalar as a Python one (NaN/inf kept: Python's json writes and reads them back exactly).
-
-    Through the hook, not a plain copy made first: a search rewrites its checkpoint after
-    every generation with every record so far (2520 records, 4.1 MB: 0.094–0.097 s against
-    0.138–0.150 s with the copy, the same bytes)."""
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, np.generic):
-        return v.item()
-    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
-
-
 def _dumps(payload: dict) -> str:
-    return json.dumps(payload, default=_json_default) + "\n"
+    """A checkpoint's text.  Numpy values go through json's hook, not a plain copy made first:
+    a search rewrites its checkpoint after every generation with every record so far (2520
+    records, 4.1 MB: 0.094–0.097 s against 0.138–0.150 s with the copy, the same bytes)."""
+    return json.dumps(payload, default=json_default) + "\n"
 
 
 def save_checkpoint(run_dir: str | Path, state: dict) -> Path:
