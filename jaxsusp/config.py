@@ -50,7 +50,11 @@ HOST_DEVICE_FLAG = "--xla_force_host_platform_device_count"
 #: design-sims/s in float64, 6222 and 6228 against 5774 and 5912 in float32, the metrics bit
 #: for bit the same; a search generation (24 sets on ``train``) 0.275 and 0.277 against 0.269
 #: and 0.267 s, and 64 batched LMI designs 107.0 and 111.7 against 110.2 and 107.0 a second:
-#: within the noise.
+#: within the noise.  Not set, measured on 2 cores of an AVX2 machine (2048 sets, 5 s, caches
+#: off): ``--xla_cpu_use_fusion_emitters=false`` 1098 against 1584–1606 design-sims/s;
+#: ``--xla_cpu_opt_preset=CPU_OPT_PRESET_FAST_RUNTIME`` 1586 (the same);
+#: ``--xla_cpu_parallel_codegen_split_count=1`` loaded a stored executable in 0.66–0.73 s
+#: against 0.66–0.95 s (see :func:`jaxsusp.programs.prepare` for what a load costs).
 _TUNING = {"--xla_cpu_prefer_vector_width": "512",
            "--xla_cpu_copy_insertion_use_region_analysis": "true"}
 #: Values of ``JAXSUSP_COMPILATION_CACHE`` (or of ``compilation_cache``) that turn the cache off.

@@ -108,7 +108,8 @@ def prepare(fun, dynamic: dict, statics: dict, name: str) -> bool:
     without running it, so that the call later runs at once; True if it did.
 
     Why: a new process pays each program's load when it first calls it (0.3–0.5 s for a
-    simulation program, mostly XLA reading the compiled executable), which a caller that knows
+    simulation program, mostly XLA reading the compiled executable; ``perf`` on one such load put
+    about half of XLA's part in rebuilding the optimised HLO module from its proto), which a caller that knows
     what it will run can pay while it waits for something else.  A program not stored yet is
     left to the call: compiling it ahead costs what the call would, and it competed with the
     work it was meant to overlap (measured, the demo's search with empty caches: its four
