@@ -108,14 +108,14 @@ def prepare(fun, dynamic: dict, statics: dict, name: str) -> bool:
     without running it, so that the call later runs at once; True if it did.
 
     Why: a new process pays each program's load when it first calls it (0.3–0.5 s for a
-    simulation program, mostly XLA reading the compiled executable; ``perf`` on one such load put
-    about half of XLA's part in rebuilding the optimised HLO module from its proto), which a caller that knows
-    what it will run can pay while it waits for something else.  A program not stored yet is
-    left to the call: compiling it ahead costs what the call would, and it competed with the
-    work it was meant to overlap (measured, the demo's search with empty caches: its four
-    simulation programs compiled in 35 s beside the solve workers' first compilations (alone,
-    18 s), and the workers were ready after 72 s instead of 51 s).  Failures are ignored: the call would then
-    load it itself."""
+    simulation program, mostly XLA reading the compiled executable; ``perf`` on one such load
+    put about half of XLA's part in rebuilding the optimised HLO module from its proto), which a
+    caller that knows what it will run can pay while it waits for something else.  A program not
+    stored yet is left to the call: compiling it ahead costs what the call would, and it
+    competed with the work it was meant to overlap (measured, the demo's search with empty
+    caches: its four simulation programs compiled in 35 s beside the solve workers' first
+    compilations (alone, 18 s), and the workers were ready after 72 s instead of 51 s).  Failures
+    are ignored: the call would then load it itself."""
     leaves, tree = jax.tree_util.tree_flatten(dynamic)
     try:
         path = _path(tree, leaves, statics, name)
