@@ -346,7 +346,7 @@ RESOLVED = np.array([[3386.8703675509796, 3379.2561994605776, 740.6738504661369,
 
 
 def test_ros2_flags_a_run_its_step_does_not_resolve():
-    """ROS2's convergence check (flag 64) against diffrax's Kvaerno5 (rtol 1e-8), an
+    """ROS2's convergence check (flag 64) against diffrax's Kvaerno5 (rtol 1e-9), an
     independent implicit method with error control, on the same 5 s: the flagged run's peak
     voltage at 8 steps is several times Kvaerno5's (measured 43.7 V against 4.95 V) and its
     saturation share off (0.54 % against 0.08 %); the unflagged run's peak voltage agrees to
@@ -369,7 +369,10 @@ def test_ros2_flags_a_run_its_step_does_not_resolve():
         return fn(jnp.asarray(K[j]), eps[j])
 
     for j in (0, 1):
-        ref = run(Adaptive("kvaerno5", 1e-8, 1e-10), j)
+        # rtol 1e-9: at 1e-8 Kvaerno5's run of the first set went non-finite on 2 cores of an
+        # AVX-512 AMD EPYC (flags 43; it had not on AVX2 machines); at 1e-7 and at 1e-9 it
+        # gave the same peak voltage (4.9472 and 4.9471 V) and saturation share (0.08 %).
+        ref = run(Adaptive("kvaerno5", 1e-9, 1e-11), j)
         assert bool(ref.valid)
         if j == 0:
             assert m.max_voltage[0] > 3.0 * float(ref.max_voltage)
