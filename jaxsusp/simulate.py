@@ -13,7 +13,8 @@ module is the host-side scheduler around it:
 * a batch is split into groups of equal substep count, each group one ``jit(vmap(rollout))``
   call, padded to a bucket size so that a genetic algorithm's varying group sizes reuse
   compiled code, cut into chunks, and sharded over the local devices (on a CPU, one XLA host
-  device per core: see :func:`jaxsusp.configure`);
+  device per core: see :func:`jaxsusp.configure`); small groups share a call, one a device
+  (:mod:`jaxsusp.schedule`);
 * every group reads the road off one :class:`~jaxsusp.rollout.RoadTable` per road and
   horizon, computed once and kept across calls (the road is the same for every member);
 * :func:`prepare_batch` loads the small groups' programs ahead, without running them.
@@ -46,6 +47,7 @@ from .roads import Road
 from .rollout import RoadTable, Trajectory, road_table, rollout
 from .routes import (ADAPTIVE, FLAGGED, REFINE, REFINE_BELOW, RK4_SUBSTEP_LIMIT, ROS2, ROSENBROCK_SUBSTEPS,
                      batch_substeps, leading, route_of, solver_for, solver_histogram, substeps_of)
+from .schedule import MIN_BUCKET, STATIC_GROUP, bucket, calls as _calls
 from .solvers import RK4, Rosenbrock
 from .stepsize import LADDER
 
@@ -147,20 +149,6 @@ def simulate_paired(
     return Metrics(*out)
 
 
-#: The smallest padded group.  Measured on the 7 train scenarios (paper24-like sets, 3
-#: substeps, best of 3, 2 host devices): groups of 1, 2, 4 and 8 sets took 0.15–0.20 s alike
-#: (the kernels' launches cost, not the members), 16 took 0.26 s, 32 0.47 s; a search traced a
-#: program for each of 2, 4 and 8 before (about 1.1 s each, every process).
-MIN_BUCKET = 8
-
-
-def _bucket(n: int, n_devices: int) -> int:
-    """Padded group size: powers of two from MIN_BUCKET up to 256, then multiples of 256;
-    ≥ ``n_devices``."""
-    size = max(MIN_BUCKET, 1 << (n - 1).bit_length()) if n <= 256 else -(-n // 256) * 256
-    return -(-size // n_devices) * n_devices
-
-
 def _shard(a: np.ndarray):
     """Place ``a`` on all local devices, split along its first (batch) axis."""
     devices = jax.local_devices()
@@ -168,18 +156,6 @@ def _shard(a: np.ndarray):
         return jnp.asarray(a)
     mesh = Mesh(np.array(devices), ("batch",))
     return jax.device_put(jnp.asarray(a), NamedSharding(mesh, PartitionSpec("batch")))
-
-
-#: Largest batch one call integrates; larger groups run as several calls.  Measured on road
-#: (25), 4096 gain sets, 2 host devices: with the (N, 6) state and batched dots, chunks of
-#: 1024 ran 1.7× faster than one call of 4096 (the working set of a step then stayed in
-#: cache); with the elementwise stage loop (a tuple state, :func:`jaxsusp.solvers.rk4_step`)
-#: chunks of 2048 and one call of 4096 ran alike and 1.25–1.3× faster than chunks of 1024
-#: (2 s horizon, interleaved, load ~4: 1.24 and 1.22 s against 1.58 s).
-CHUNK = 2048
-#: Groups at least this large compile with a static (unrolled) substep count: 10–30 % faster
-#: per step, worth a compilation; smaller groups share one program with a traced count.
-STATIC_GROUP = 256
 
 
 #: Precisions of :func:`simulate_batch`'s ``dtype``.
@@ -198,10 +174,13 @@ def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batche
                plant_batched, paired, n_observed=None, dtype="float64") -> Metrics:
     """vmap of :func:`rollout` over gains (and roads, plants), with the solver of
     ``static_route`` (a :func:`route_of` code); ``"rk4"`` or ``"ros2"``: that method with a
-    traced ``substeps``, so that a genetic algorithm's small groups with varying substep
-    counts reuse one program per bucket size.  ``road``: a Road or its RoadTable.
-    ``n_observed`` (paired only): samples observed per scenario ``(S,)``.  ``dtype``
-    ``"float32"``: an RK4 route integrates in single precision (see :func:`simulate_batch`).
+    traced substep count, so that a genetic algorithm's small groups with varying substep
+    counts reuse one program per bucket size.  ``substeps``: the count of each local device's
+    share ``(n_devices,)``, sharded as the gain sets are (a call may run a different small
+    group on each device: :func:`jaxsusp.schedule.calls`; a static route ignores it).  ``road``: a Road or
+    its RoadTable.  ``n_observed`` (paired only): samples observed per scenario ``(S,)``.
+    ``dtype`` ``"float32"``: an RK4 route integrates in single precision (see
+    :func:`simulate_batch`).
     """
     observer = MetricsObserver(dt)
     rk4 = static_route == "rk4" or (isinstance(static_route, int) and static_route > 0)
@@ -211,32 +190,37 @@ def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batche
     # for the whole batch (a branch, not a select that would run it for every interval).
     axes = ("gains",) + (("scenarios",) if paired else (("roads",) if road_batched else ())
                          + (("plants",) if plant_batched else ()))
-    if static_route == "rk4":  # a small group: see STATIC_GROUP
-        solver = RK4(substeps, REFINE, axes, unroll_stages=True, refine_below=REFINE_BELOW)
-    elif static_route == "ros2":
-        solver = Rosenbrock(substeps)
-    else:
-        solver = solver_for(static_route, axes)
 
-    def one(p, K, eps, road, n_obs=None):
-        return rollout(p, FuzzyPDC(K, eps), road, solver, observer, n_steps, dt, n_observed=n_obs)[0]
+    def run(p, K, eps, road, n_observed, substeps):  # one device's share
+        if static_route == "rk4":  # a small group: see STATIC_GROUP
+            solver = RK4(substeps[0], REFINE, axes, unroll_stages=True, refine_below=REFINE_BELOW)
+        elif static_route == "ros2":
+            solver = Rosenbrock(substeps[0])
+        else:
+            solver = solver_for(static_route, axes)
 
-    if paired:  # scenario axis: the s-th plant drives on the s-th road, for its own horizon
-        fn = jax.vmap(one, in_axes=(None, 0, 0, None, None), axis_name="gains")
-        fn = jax.vmap(fn, in_axes=(0, None, None, 0, 0), axis_name="scenarios")
-    else:
-        fn = jax.vmap(lambda p, K, eps, road, _: one(p, K, eps, road), in_axes=(None, 0, 0, None, None),
-                      axis_name="gains")
-        if road_batched:
-            fn = jax.vmap(fn, in_axes=(None, None, None, 0, None), axis_name="roads")
-        if plant_batched:
-            fn = jax.vmap(fn, in_axes=(0, None, None, None, None), axis_name="plants")
-    return _per_device(fn, len(axes) - 1)(p, K, eps, road, n_observed)
+        def one(p, K, eps, road, n_obs=None):
+            return rollout(p, FuzzyPDC(K, eps), road, solver, observer, n_steps, dt, n_observed=n_obs)[0]
+
+        if paired:  # scenario axis: the s-th plant drives on the s-th road, for its own horizon
+            fn = jax.vmap(one, in_axes=(None, 0, 0, None, None), axis_name="gains")
+            fn = jax.vmap(fn, in_axes=(0, None, None, 0, 0), axis_name="scenarios")
+        else:
+            fn = jax.vmap(lambda p, K, eps, road, _: one(p, K, eps, road), in_axes=(None, 0, 0, None, None),
+                          axis_name="gains")
+            if road_batched:
+                fn = jax.vmap(fn, in_axes=(None, None, None, 0, None), axis_name="roads")
+            if plant_batched:
+                fn = jax.vmap(fn, in_axes=(0, None, None, None, None), axis_name="plants")
+        return fn(p, K, eps, road, n_observed)
+
+    return _per_device(run, len(axes) - 1)(p, K, eps, road, n_observed, substeps)
 
 
 def _per_device(fn, n_lead: int):
-    """``fn(p, K, eps, road, n_observed)`` run on each local device for its own share of the
-    gain sets (``jax.shard_map``), its result's gain axis after ``n_lead`` others.  Why: a
+    """``fn(p, K, eps, road, n_observed, substeps)`` run on each local device for its own
+    share of the gain sets and of ``substeps`` (``jax.shard_map``), its result's gain axis
+    after ``n_lead`` others.  Why: a
     batch-wide decision inside (RK4's repeat of a crossing interval) is then each device's
     own; taken over the whole sharded batch it was an all-reduce per sample interval that
     kept the two host devices in lockstep (measured: 13 % slower at N = 2048, 2 s, against
@@ -246,7 +230,7 @@ def _per_device(fn, n_lead: int):
         return fn
     mesh = Mesh(np.array(devices), ("batch",))
     rep, split = PartitionSpec(), PartitionSpec("batch")
-    return jax.shard_map(fn, mesh=mesh, in_specs=(rep, split, split, rep, rep),
+    return jax.shard_map(fn, mesh=mesh, in_specs=(rep, split, split, rep, rep, split),
                          out_specs=PartitionSpec(*([None] * n_lead), "batch"), check_vma=False)
 
 
@@ -293,15 +277,6 @@ def _road_for(road: Road, n_steps: int, dt: float, batched: bool):
     while len(_tables) > TABLE_CACHE:
         _tables.popitem(last=False)
     return _tables[key]
-
-
-def _calls(route: np.ndarray) -> list[tuple[np.ndarray, int]]:
-    """The calls of a batch: (members, route code), a group per route cut into chunks of
-    :data:`CHUNK`.  (One call for the small RK4 groups together, each member at its own
-    count under a vmapped loop bound, measured slower than a call per count: 9.6–10.0 s
-    against 1.0–1.5 s for a search generation of 24 designs on the train set.)"""
-    return [(members[i:i + CHUNK], int(r)) for r in np.unique(route[route != FLAGGED])
-            for members in [np.flatnonzero(route == r)] for i in range(0, members.size, CHUNK)]
 
 
 def simulate_batch(
@@ -362,18 +337,19 @@ def simulate_batch(
     flags = np.select([~finite, sub < 0, route == FLAGGED], [FLAG_NONFINITE, FLAG_UNSTABLE, FLAG_TOO_STIFF], 0)
     out = [np.array(v) for v in flagged_metrics(lead + (K.shape[0],), flags)]
     pending = []  # dispatch every call first (JAX runs them asynchronously), then collect
-    calls = _calls(route)
-    table = _road_for(road, n, dt, road_batched) if any(r != ADAPTIVE for _, r in calls) else road
-    for idx, r in calls:
-        size = _bucket(idx.size, jax.local_device_count())
-        padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
-        m = programs.call(_run_gains, *_group_args(p, K[padded], eps[padded], road if r == ADAPTIVE else table, r,
-                                                   n, dt, observed, road_batched, plant_batched, paired, dtype),
+    calls = _calls(route, jax.local_device_count())
+    table = _road_for(road, n, dt, road_batched) if any(c.routes[0] != ADAPTIVE for c in calls) else road
+    for c in calls:
+        on = road if c.routes[0] == ADAPTIVE else table
+        m = programs.call(_run_gains, *_group_args(p, K[c.padded], eps[c.padded], on, c.routes, n, dt, observed,
+                                                   road_batched, plant_batched, paired, dtype),
                           "simulate")
-        pending.append((idx, Metrics(*m)))
-    for idx, m in pending:
+        pending.append((c, Metrics(*m)))
+    for c, m in pending:
         for field, arr in zip(out, m):
-            field[..., idx] = np.asarray(arr)[..., : idx.size]
+            arr = np.asarray(arr)
+            for members, offset in c.parts:
+                field[..., members] = arr[..., offset: offset + members.size]
     return Metrics(*out)
 
 
@@ -393,16 +369,19 @@ def _horizon(p, road, duration, dt: float, paired: bool):
     return int(horizons.max()), jnp.asarray(np.broadcast_to(horizons, (leading(p),)))
 
 
-def _group_args(p, K, eps, road, route: int, n: int, dt: float, observed, road_batched: bool,
+def _group_args(p, K, eps, road, routes: tuple, n: int, dt: float, observed, road_batched: bool,
                 plant_batched: bool, paired: bool, dtype: str) -> tuple[dict, dict]:
-    """(dynamic, static) arguments of :func:`_run_gains` for one padded group ``K``
-    ``(size, 2, 6)``, ``eps`` ``(size,)`` on ``route`` (a :func:`route_of` code)."""
+    """(dynamic, static) arguments of :func:`_run_gains` for one padded call ``K``
+    ``(size, 2, 6)``, ``eps`` ``(size,)``, each device's share on its code of ``routes``
+    (:func:`route_of` codes of one method; several only for small groups, see
+    :func:`jaxsusp.schedule.calls`)."""
     # Groups below STATIC_GROUP share one program per method with a traced substep count:
     # no unrolling, and no compilation per count.
+    route = routes[0]
     traced = route != ADAPTIVE and K.shape[0] < STATIC_GROUP
     static = ("ros2" if route == ROS2 else "rk4") if traced else int(route)
-    steps = jnp.asarray(ROSENBROCK_SUBSTEPS if route == ROS2 else max(route, 1))
-    return (dict(p=p, K=_shard(K), eps=_shard(eps), substeps=steps, road=road, n_observed=observed),
+    steps = np.array([ROSENBROCK_SUBSTEPS if r == ROS2 else max(r, 1) for r in routes])
+    return (dict(p=p, K=_shard(K), eps=_shard(eps), substeps=_shard(steps), road=road, n_observed=observed),
             dict(n_steps=n, dt=float(dt), static_route=static, road_batched=road_batched,
                  plant_batched=plant_batched, paired=paired, dtype=dtype))
 
@@ -424,10 +403,11 @@ def prepare_batch(p: PlantParams, road: Road, duration: float | Float[Array, " S
     n, observed = _horizon(p, road, duration, dt, paired)
     plant_batched, road_batched = plant_batched or paired, road_batched or paired
     table = _road_for(road, n, dt, road_batched)
-    for size in sorted({_bucket(int(s), jax.local_device_count()) for s in sizes}):
+    for size in sorted({bucket(int(s), jax.local_device_count()) for s in sizes}):
         if size >= STATIC_GROUP:
             continue
         for method in methods:
-            args = _group_args(p, np.zeros((size, 2, 6)), np.ones(size), table, codes[method], n, dt, observed,
+            args = _group_args(p, np.zeros((size, 2, 6)), np.ones(size), table,
+                               (codes[method],) * jax.local_device_count(), n, dt, observed,
                                road_batched, plant_batched, paired, dtype)
             programs.prepare(_run_gains, *args, "simulate")

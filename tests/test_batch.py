@@ -109,3 +109,54 @@ def test_bad_members_stay_in_their_rows_of_a_scenario_batch(plant, gains):
     assert np.all(m.flags[:, 1] == FLAG_NONFINITE) and np.all(m.flags[:, 2] == FLAG_UNSTABLE)
     assert np.all(np.isnan(m.rms_accel[:, 1:3]))
     np.testing.assert_allclose(m.rms_accel[:, [0, 3]], clean.rms_accel, rtol=1e-12)
+
+
+def test_schedule_packs_small_groups_one_per_device():
+    """Every member that is not flagged sits in exactly one call, inside its own device's
+    share; small groups of one method share a call (one a device, each its own count), a
+    group above PACK_PER_DEVICE and the ROS2 group keep calls of their own."""
+    from jaxsusp.routes import FLAGGED, ROS2
+    from jaxsusp.schedule import PACK_PER_DEVICE, calls
+
+    sizes = {1: 8, 2: 4, 3: 4, 4: 1, 6: 2, 12: 2, ROS2: 1, FLAGGED: 3}
+    route = np.concatenate([np.full(n, r) for r, n in sizes.items() if n] + [np.full(PACK_PER_DEVICE + 5, 8)])
+    route = np.random.default_rng(0).permutation(route)
+    out = calls(route, 2)
+    seen = np.concatenate([m for c in out for m, _ in c.parts])
+    assert np.array_equal(np.sort(seen), np.flatnonzero(route != FLAGGED))
+    for c in out:
+        per = c.padded.size // 2
+        assert c.padded.size % 2 == 0 and len(c.routes) == 2
+        assert len({r == ROS2 for r in c.routes}) == 1  # one method a call
+        for members, offset in c.parts:
+            device = offset // per
+            np.testing.assert_array_equal(c.padded[offset:offset + members.size], members)
+            assert (offset + members.size <= (device + 1) * per) or len(c.parts) == 1
+            assert np.all(route[members] == c.routes[device])
+    packed = [c for c in out if len(c.parts) > 1]
+    # the six small RK4 groups pair up; the group of PACK_PER_DEVICE + 5 and ROS2's do not
+    assert len(packed) == 3 and len(out) == 5
+
+
+def test_packed_small_groups_give_each_member_its_own_result(plant, road):
+    """Members at six integrators (RK4 at 3, 4, 6, 8 and 12 substeps, ROS2), small groups
+    that share calls one a device (when there are two devices), get the metrics each gets
+    in a batch of its own."""
+    import jax
+
+    from jaxsusp.routes import route_of
+    from jaxsusp.schedule import calls
+    from jaxsusp.simulate import batch_substeps
+
+    K0 = js.load_gains("paper24")
+    K = np.stack([K0 * np.r_[1, 1, 1, 1, 1, s] for s in (1.0, 0.9, 1.3, 1.5, 2.0, 3.0, 4.0)])
+    route = route_of(batch_substeps(plant, K, 1e-3), "implicit")
+    assert len(set(route.tolist())) == 6
+    if jax.local_device_count() > 1:
+        assert any(len(c.parts) > 1 for c in calls(route, jax.local_device_count()))
+    m = js.simulate_batch(plant, K, road, duration=1.0)
+    for i in range(len(K)):
+        solo = js.simulate_batch(plant, K[i:i + 1], road, duration=1.0)
+        assert bool(solo.valid[0]) and bool(m.valid[i])
+        for name in ("rms_accel", "wk_rms_accel", "max_voltage", "max_force"):
+            assert getattr(m, name)[i] == pytest.approx(float(getattr(solo, name)[0]), rel=1e-12, abs=0)
