@@ -171,14 +171,15 @@ def observe(m: PlantMatrices, ctrl: Controller, road: Road, x, t) -> Sample:
         u = 0.0 * force
         arg = p.Ps + 0.0 * force  # an ideal force has no square root to leave
         accel = _output(m, xe)
-        cert_ratio = jnp.abs(force) / p.force_region
+        cert_ratio = jnp.abs(force) * (1.0 / p.force_region)
     else:
         force = x[4]
         u = ctrl.voltage(p, x)
         # The model holds only while |F_a| < P_s·A_s, whatever the sign of x6.
-        arg = p.Ps - jnp.abs(x[4]) / p.As
+        arg = p.Ps - jnp.abs(x[4]) * (1.0 / p.As)
         accel = _output(m, x)
-        cert_ratio = jnp.maximum(jnp.abs(force) / p.force_region, jnp.abs(u) * ctrl.eps / p.ulim)
+        # reciprocals, not divisions per member and sample (see jaxsusp.model.sqrt_argument)
+        cert_ratio = jnp.maximum(jnp.abs(force) * (1.0 / p.force_region), jnp.abs(u) * (ctrl.eps / p.ulim))
     f = nonlinearity(p, x[4], x[5])
     tyre = p.kt * x[1]
     static = static_tyre_load(p)
@@ -195,7 +196,7 @@ def observe(m: PlantMatrices, ctrl: Controller, road: Road, x, t) -> Sample:
         saturated=jnp.abs(u) > p.ulim,
         outside_ts=jnp.abs(force) > p.force_region,
         outside_cert=cert_ratio > 1.0,
-        tyre_ratio=tyre / static,
+        tyre_ratio=tyre * (1.0 / static),
         tyre_lift=jnp.abs(tyre) > static,
         road_velocity=w,
         voltage_ratio=jnp.abs(u) / p.ulim,

@@ -54,9 +54,12 @@ def vertex_matrices(p: PlantParams) -> tuple[Float[Array, "6 6"], Float[Array, "
 def sqrt_argument(p: PlantParams, x5, x6):
     """P_s − sgn(x6)·x5/A_s, the argument of the square root in (4) [Pa].
 
-    The model is valid only while it is positive, i.e. |F_a| < P_s·A_s.
+    The model is valid only while it is positive, i.e. |F_a| < P_s·A_s.  Written with the
+    reciprocal 1/A_s (as :func:`membership` and the observed ratios are): a scalar computed
+    once instead of a division per member, evaluated four times a step (see
+    ``docs/metrics.md``, "Sampling and integration", for the measured gain).
     """
-    return p.Ps - jnp.sign(x6) * x5 / p.As
+    return p.Ps - jnp.sign(x6) * x5 * (1.0 / p.As)
 
 
 def nonlinearity(p: PlantParams, x5, x6):
@@ -72,4 +75,4 @@ def nonlinearity(p: PlantParams, x5, x6):
 
 def membership(p: PlantParams, f):
     """h1 of (5), clipped to [0, 1] outside the T-S region; h2 = 1 − h1."""
-    return jnp.clip((p.fmax - f) / (p.fmax - p.fmin), 0.0, 1.0)
+    return jnp.clip((p.fmax - f) * (1.0 / (p.fmax - p.fmin)), 0.0, 1.0)
