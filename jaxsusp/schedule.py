@@ -25,8 +25,8 @@ MIN_BUCKET = 8
 #: ~4: 1.24 and 1.22 s against 1.58 s), and one call of 4096 a little faster again: 5 s,
 #: best of 3, three interleaved pairs on 2 cores of an AVX-512 AMD EPYC (2026-12-24),
 #: 4848, 4888 and 4904 against 4564, 4819 and 4697 design-sims/s, the same metrics bit for
-#: bit (four pairs on an AVX2 machine the session before: a median 3 % apart, within its
-#: noise).
+#: bit (``bench_sim.py``, two pairs: 4752 and 4745 against 4657 and 4827; four pairs on an
+#: AVX2 machine the session before: a median 3 % apart, both within their noise).
 CHUNK = 4096
 #: Groups at least this large compile with a static (unrolled) substep count: 10–30 % faster
 #: per step, worth a compilation; smaller groups share one program with a traced count.
