@@ -92,6 +92,7 @@ def calls(route: np.ndarray, n_devices: int) -> list[Call]:
                 continue
             per = bucket(n_devices * these[0][0].size, n_devices) // n_devices
             slots = these + [(these[0][0][:1], these[0][1])] * (n_devices - len(these))
-            out.append(Call(np.concatenate([np.concatenate([m, np.full(per - m.size, m[0])]) for m, _ in slots]),
-                            tuple(r for _, r in slots), tuple((m, d * per) for d, (m, _) in enumerate(these))))
+            padded = np.concatenate([np.concatenate([m, np.full(per - m.size, m[0])]) for m, _ in slots])
+            out.append(Call(padded, tuple(r for _, r in slots),
+                            tuple((m, d * per) for d, (m, _) in enumerate(these))))
     return out

@@ -177,10 +177,10 @@ def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batche
     traced substep count, so that a genetic algorithm's small groups with varying substep
     counts reuse one program per bucket size.  ``substeps``: the count of each local device's
     share ``(n_devices,)``, sharded as the gain sets are (a call may run a different small
-    group on each device: :func:`jaxsusp.schedule.calls`; a static route ignores it).  ``road``: a Road or
-    its RoadTable.  ``n_observed`` (paired only): samples observed per scenario ``(S,)``.
-    ``dtype`` ``"float32"``: an RK4 route integrates in single precision (see
-    :func:`simulate_batch`).
+    group on each device: :func:`jaxsusp.schedule.calls`; a static route ignores it).
+    ``road``: a Road or its RoadTable.  ``n_observed`` (paired only): samples observed per
+    scenario ``(S,)``.  ``dtype`` ``"float32"``: an RK4 route integrates in single precision
+    (see :func:`simulate_batch`).
     """
     observer = MetricsObserver(dt)
     rk4 = static_route == "rk4" or (isinstance(static_route, int) and static_route > 0)
@@ -220,11 +220,10 @@ def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batche
 def _per_device(fn, n_lead: int):
     """``fn(p, K, eps, road, n_observed, substeps)`` run on each local device for its own
     share of the gain sets and of ``substeps`` (``jax.shard_map``), its result's gain axis
-    after ``n_lead`` others.  Why: a
-    batch-wide decision inside (RK4's repeat of a crossing interval) is then each device's
-    own; taken over the whole sharded batch it was an all-reduce per sample interval that
-    kept the two host devices in lockstep (measured: 13 % slower at N = 2048, 2 s, against
-    1 % on one device)."""
+    after ``n_lead`` others.  Why: a batch-wide decision inside (RK4's repeat of a crossing
+    interval) is then each device's own; taken over the whole sharded batch it was an
+    all-reduce per sample interval that kept the two host devices in lockstep (measured:
+    13 % slower at N = 2048, 2 s, against 1 % on one device)."""
     devices = jax.local_devices()
     if len(devices) == 1:
         return fn
