@@ -59,11 +59,14 @@ class Call(NamedTuple):
     parts: tuple
 
 
+def _padded(members: np.ndarray, size: int) -> np.ndarray:
+    """``members`` followed by copies of its first, to ``size`` (the copies' results are dropped)."""
+    return np.concatenate([members, np.full(size - members.size, members[0])])
+
+
 def whole(members: np.ndarray, route: int, n_devices: int) -> Call:
     """One group over every device, padded to its bucket with copies of its first member."""
-    size = bucket(members.size, n_devices)
-    return Call(np.concatenate([members, np.full(size - members.size, members[0])]),
-                (route,) * n_devices, ((members, 0),))
+    return Call(_padded(members, bucket(members.size, n_devices)), (route,) * n_devices, ((members, 0),))
 
 
 def calls(route: np.ndarray, n_devices: int) -> list[Call]:
@@ -92,7 +95,6 @@ def calls(route: np.ndarray, n_devices: int) -> list[Call]:
                 continue
             per = bucket(n_devices * these[0][0].size, n_devices) // n_devices
             slots = these + [(these[0][0][:1], these[0][1])] * (n_devices - len(these))
-            padded = np.concatenate([np.concatenate([m, np.full(per - m.size, m[0])]) for m, _ in slots])
-            out.append(Call(padded, tuple(r for _, r in slots),
+            out.append(Call(np.concatenate([_padded(m, per) for m, _ in slots]), tuple(r for _, r in slots),
                             tuple((m, d * per) for d, (m, _) in enumerate(these))))
     return out

@@ -119,7 +119,7 @@ def test_schedule_packs_small_groups_one_per_device():
     from jaxsusp.schedule import PACK_PER_DEVICE, calls
 
     sizes = {1: 8, 2: 4, 3: 4, 4: 1, 6: 2, 12: 2, ROS2: 1, FLAGGED: 3}
-    route = np.concatenate([np.full(n, r) for r, n in sizes.items() if n] + [np.full(PACK_PER_DEVICE + 5, 8)])
+    route = np.concatenate([np.full(n, r) for r, n in sizes.items()] + [np.full(PACK_PER_DEVICE + 5, 8)])
     route = np.random.default_rng(0).permutation(route)
     out = calls(route, 2)
     seen = np.concatenate([m for c in out for m, _ in c.parts])
