@@ -293,8 +293,11 @@ class LMIEngine:
         return dict(Q=Q, K=K, Y=K @ Q, mu=float(mu), gamma_solver=g_sol,
                     gamma=g_sol * (1.0 + GAMMA_MARGIN))
 
-    def _scaled(self, s: Solution | None) -> tuple | None:
-        """A verified solution's (Q̃, μ, g, Ỹ...) in the solver's coordinates (or None)."""
+    def _scaled(self, s: Solution | tuple | None) -> tuple | None:
+        """A verified solution's (Q̃, μ, g, Ỹ...) in the solver's coordinates (or None); a
+        tuple is already that (:func:`jaxsusp.lmi_start.stage1_starts`)."""
+        if isinstance(s, tuple):
+            return s
         if s is None or not s.verified:
             return None
         T = self.T
@@ -315,8 +318,9 @@ class LMIEngine:
         A point is done at its first answer that passes :meth:`verify`.  Never raises for an
         infeasible or numerically failed point: its :class:`Solution` says so.  ``start``
         (optional, per point): a verified solution of this engine whose (Q, μ, g, Y) the backend
-        may begin from (stage 2 from stage 1's point); it changes where a solve starts, never
-        what is accepted.
+        may begin from (stage 2 from stage 1's point), or those values in the solver's
+        coordinates (stage 1 from :mod:`jaxsusp.lmi_start`); it changes where a solve starts,
+        never what is accepted.
         """
         attempts = self.backend.attempts(solver)
         read = [self.Q, self.mu, self.g] + ([] if self.fixed_gains else self.Y)

@@ -16,8 +16,9 @@ parameter assignments every member then runs the same fixed-shape iteration:
   Clarabel's (measured: at most 8.7e-4 relative on 200 points).  The stage-2 log det Q̃ has
   no maximum at all (it grows by ln 10 per decade of the box, along Q̃₀₀): there the box
   decides the answer (``experiments/bench_lmi.py --box-sweep``).
-* stage 2 may start from a given strictly feasible point (the verified stage-1 design):
-  phase 1 then ends at its first step.
+* a solve may start from a given strictly feasible point (stage 2 from the verified stage-1
+  design, stage 1 from :mod:`jaxsusp.lmi_start`'s reference points): phase 1 then ends at its
+  first step.
 
 Newton steps by Cholesky: with F_k = L Lᵀ and W_ki = L⁻¹ F_ki L⁻ᵀ the gradient is −tr W_ki
 and the Hessian Σ_k ⟨W_ki, W_kj⟩, each block over only the coordinates it depends on
@@ -337,6 +338,16 @@ class BatchedSDP:
         phat = np.asarray(phat, float)
         start = (np.full((len(phat), self.sdp.n), np.nan) if start is None
                  else np.asarray(start, float))
+        # Rows with a start first: a chunk runs as long as its slowest member, and a start
+        # saves about a third of stage 1's Newton steps.  Stage 1 on 96 points of the GA's
+        # range (60 and 44 of them with a start, two seeds), Newton steps summed over chunks:
+        # 673 and 716 in this order, 798 and 808 in the given one, 846 and 848 without starts
+        order = np.argsort(~np.all(np.isfinite(start), axis=1), kind="stable")
+        back = np.argsort(order)
+        res = self._solve_rows(phat[order], start[order])
+        return Result(res.x[back], res.status[back], res.iterations[back], res.f0[back])
+
+    def _solve_rows(self, phat: np.ndarray, start: np.ndarray) -> Result:
         devices = jax.local_devices()
         pending = [self._dispatch(phat[k : k + CHUNK], start[k : k + CHUNK],
                                   devices[(k // CHUNK) % len(devices)])

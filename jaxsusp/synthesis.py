@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import cvxpy as cp
 import numpy as np
 
+from . import lmi_start
 from .criteria import CRITERIA, DEFAULT_CRITERION, DEFAULT_DELTA, ride_weight  # noqa: F401 (API)
 from .errors import InputError, SolverError
 from .lmi import (DEFAULT_SCALING, ETA, GAMMA_MARGIN, REF_SCALING, SOLVERS,  # noqa: F401 (API)
@@ -225,8 +226,10 @@ class DesignProblem:
         if not np.all(np.isfinite(deltas) & (deltas >= 0)):
             raise InputError(f"delta must be a finite number >= 0, got {delta}")
         E, ell = self.engine, bool(ellipsoid_in_region)
-        s1s = E.solve_many(E.problem("min_gamma", ellipsoid=ell),
-                           [LMIPoint(e, r) for e, r in pts], solver, check_hinf)
+        f1, p1 = E.problem("min_gamma", ellipsoid=ell), [LMIPoint(e, r) for e, r in pts]
+        # the barrier method can skip phase 1 from a reference point (cvxpy would ignore it)
+        first = lmi_start.stage1_starts(E, f1, p1) if E.backend.name == "jax" else None
+        s1s = E.solve_many(f1, p1, solver, check_hinf, start=first)
         # The cap is built on the solver's γ*, not the reported one: the margin is a report.
         todo = [j for j, s in enumerate(s1s) if s.verified] if criterion != "min_gamma" else []
         s2s = {}

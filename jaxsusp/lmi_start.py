@@ -1,0 +1,147 @@
+"""Strictly feasible starts for stage 1 (min γ²), so that the batched barrier method can skip
+its phase 1.
+
+Phase 1 of the barrier method starts from x = 0 and spends about 25 of stage 1's 60 Newton
+steps reaching a strictly feasible point, most of them drifting along the directions in which
+the set is unbounded.  Here one reference point per band of ε is computed once per plant and
+scaling (cvxpy/Clarabel: the point deepest inside (19) at both ends of the band, with γ² = G0
+and tr Q̃ ≤ TRACE), and each design point of the band starts from it, scaled into (23):
+
+* (19) is affine in (1+ε)/2, so a point inside (19) at both ends of a band is inside it for
+  every ε of the band; (2/(1−ε))² only grows with ε and multiplies −μ ≤ 0, so the band's
+  lower end is the binding one.
+* (Q̃, Ỹ, μ, γ²) → (λQ̃, λỸ, λμ, γ²/λ) with λ ≤ 1 keeps (19) (Schur complement: every term
+  scales by λ or less), and makes Ỹ Q̃⁻¹ Ỹᵀ ≤ c of (23) hold from λ = c/(2·Ỹ Q̃⁻¹ Ỹᵀ) down;
+  also the ellipsoid bound Q̃₅₅ ≤ e when it is posed.  Below λ = LAMBDA_MIN (large ρ_p) such a
+  start was measured to save nothing, and the point gets none.
+
+A start is only a hint: the JAX backend uses it where it is strictly inside every block and
+the box (:func:`jaxsusp.lmi_ipm._solve`), and runs phase 1 otherwise; cvxpy's rungs ignore it.
+What is accepted is unchanged (the same independent verification).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import warnings
+from pathlib import Path
+from typing import Sequence
+
+import cvxpy as cp
+import numpy as np
+
+from . import programs
+from .io import write_atomic
+from .lmi_blocks import phi19_expr
+
+#: edges of the ε bands, one reference point each; a point outside gets no start.  Stage 1 on
+#: 96 points of the search's range, Newton steps summed over chunks of 8: one band
+#: [0.05, 0.95] 607, these five 530, no start 805
+BANDS = (0.01, 0.05, 0.3, 0.6, 0.8, 0.99)
+#: the references' γ²: 1e3 gave 604, 3e3 638 and 1e4 689 (one band, the same points)
+G0 = 1e3
+TRACE = 1e4  #: tr Q̃ ≤ TRACE bounds the reference problem (scaled coordinates)
+#: the smallest λ a start is given at.  The GA's range (ε ∈ [0.01, 0.99], ρ_p ∈ [1e-8, 1e2]),
+#: 96 points, rows with a start solved first: 0 (all) 799, 1e-3 703, 1e-2 673, 1e-1 721,
+#: no start 842
+LAMBDA_MIN = 1e-2
+
+
+def _reference(sc, lo: float, hi: float) -> tuple | None:
+    """(Q̃, μ, Ỹ1, Ỹ2) deepest inside (19) for ε ∈ [lo, hi] with γ² = G0, or None."""
+    Q = cp.Variable((6, 6), symmetric=True)
+    Y = [cp.Variable((1, 6)) for _ in range(2)]
+    mu, t = cp.Variable(nonneg=True), cp.Variable()
+    cons = [Q >> t * np.eye(6), cp.trace(Q) <= TRACE]
+    b = (2.0 / (1.0 - lo)) ** 2
+    for A, Yi in zip(sc.A, Y):
+        for e in (lo, hi):
+            cons.append(phi19_expr(A, sc.B1, sc.B2, sc.C, Q, Yi, 0.5 * (1.0 + e) * Yi, mu,
+                                   cp.Constant(G0), b) << -t * np.eye(9))
+    prob = cp.Problem(cp.Maximize(t), cons)
+    try:
+        with warnings.catch_warnings():  # "may be inaccurate": the backend checks each start
+            warnings.simplefilter("ignore")
+            prob.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError:
+        return None
+    if prob.status not in ("optimal", "optimal_inaccurate") or not (t.value or 0) > 0:
+        return None
+    return 0.5 * (Q.value + Q.value.T), float(mu.value), Y[0].value, Y[1].value
+
+
+def _key(sc) -> str:
+    h = hashlib.sha256(Path(__file__).read_bytes())
+    h.update(repr((BANDS, G0, TRACE)).encode())
+    for a in (*sc.A, sc.B1, sc.B2, sc.C):
+        h.update(np.ascontiguousarray(a, float).tobytes())
+    return h.hexdigest()[:32]
+
+
+_memo: dict = {}
+
+
+def _bank_for(key: str, sc) -> tuple:
+    """The references of every band (None where there is none), from the program cache's
+    folder when stored there (``starts-KEY.npz``), else solved and stored."""
+    if key in _memo:
+        return _memo[key]
+    _memo[key] = got = _stored_or_solved(key, sc)
+    return got
+
+
+def _stored_or_solved(key: str, sc) -> tuple:
+    folder = programs.cache_dir()
+    path = None if folder is None else Path(folder) / f"starts-{key}.npz"
+    if path is not None and path.is_file():
+        try:
+            with np.load(path) as z:
+                return tuple(None if not z[f"ok{k}"] else (z[f"Q{k}"], float(z[f"mu{k}"]),
+                                                         z[f"Y1{k}"], z[f"Y2{k}"])
+                             for k in range(len(BANDS) - 1))
+        except (OSError, KeyError, ValueError):
+            pass  # an unreadable file is solved again and replaced
+    bank = tuple(_reference(sc, lo, hi) for lo, hi in zip(BANDS[:-1], BANDS[1:]))
+    if path is not None:
+        arrays = {}
+        for k, r in enumerate(bank):
+            arrays[f"ok{k}"] = np.array(r is not None)
+            Q, mu, Y1, Y2 = r if r is not None else (np.zeros((6, 6)), 0.0, np.zeros((1, 6)),
+                                                    np.zeros((1, 6)))
+            arrays.update({f"Q{k}": Q, f"mu{k}": np.array(mu), f"Y1{k}": Y1, f"Y2{k}": Y2})
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        try:
+            write_atomic(path, buf.getvalue())
+        except OSError:
+            pass  # the cache only saves time
+    return bank
+
+
+def bank(engine) -> tuple:
+    """The engine's reference points, one per band of :data:`BANDS` (None: none found)."""
+    sc = engine.sc
+    return _bank_for(_key(sc), sc)
+
+
+def stage1_starts(engine, form, points: Sequence) -> list[tuple | None]:
+    """Per point, a start for the stage-1 formulation ``form`` in the solver's coordinates
+    (Q̃, μ, γ², Ỹ1, Ỹ2), or None (no band, or λ < :data:`LAMBDA_MIN`)."""
+    refs = bank(engine)
+    out: list[tuple | None] = []
+    for pt in points:
+        k = int(np.searchsorted(BANDS, float(pt.eps), side="right")) - 1
+        ref = refs[k] if 0 <= k < len(refs) else None
+        if ref is None or engine.fixed_gains:
+            out.append(None)
+            continue
+        Q, mu, Y1, Y2 = ref
+        vals = engine.assign(form, pt)
+        quad = max((Yi @ np.linalg.solve(Q, Yi.T)).item() for Yi in (Y1, Y2))
+        lam = min(1.0, 0.5 * vals[engine.par.c] / quad)
+        if form.ellipsoid:
+            lam = min(lam, 0.5 * vals[engine.par.e] / Q[4, 4])
+        out.append(None if not lam >= LAMBDA_MIN else
+                   (lam * Q, lam * mu, G0 / lam, lam * Y1, lam * Y2))
+    return out

@@ -1,0 +1,91 @@
+"""Stage 1's reference starts: strictly inside the LMIs by cvxpy's own evaluation, the same
+answers as from phase 1 in fewer Newton steps, and results in the caller's row order."""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from jaxsusp import lmi_start
+from jaxsusp.lmi import LMIEngine, LMIPoint
+
+# across every band, ρ_p from 1e-8 to 1e-2; the last two have no band or too small a λ
+POINTS = [(0.02, 1e-8), (0.04, 1e-6), (0.1, 1e-5), (0.2, 1e-7), (0.35, 1e-4), (0.5, 3e-5),
+          (0.7, 1e-6), (0.75, 1e-3), (0.85, 2e-5), (0.95, 1e-7), (0.995, 1e-5), (0.5, 1e2)]
+
+
+@pytest.fixture(scope="module")
+def engine():
+    return LMIEngine(backend="jax")
+
+
+def _min_eigs(E, form, pt, start) -> list[float]:
+    """Smallest eigenvalue of every PSD constraint's expression (cvxpy's evaluation, not the
+    extracted tensors) at the start's values; μ, γ² and a scalar bound as margins."""
+    for par, v in E.assign(form, pt).items():
+        par.value = v
+    Q, mu, g, Y1, Y2 = start
+    for var, val in ((E.Q, Q), (E.mu, mu), (E.g, g), (E.Y[0], Y1), (E.Y[1], Y2)):
+        var.value = np.asarray(val, float).reshape(var.shape)
+    out = [float(mu), float(g)]  # nonneg variables
+    for c in form.problem.constraints:
+        if isinstance(c, cp.constraints.PSD):
+            out.append(float(np.linalg.eigvalsh(0.5 * (c.args[0].value + c.args[0].value.T))[0]))
+        else:  # the ellipsoid bound, args[0] <= args[1]
+            assert isinstance(c, cp.constraints.Inequality), c
+            out.append(float(np.min(c.args[1].value - c.args[0].value)))
+    return out
+
+
+@pytest.mark.parametrize("ellipsoid", [False, True])
+def test_starts_are_strictly_inside_every_stage1_constraint(engine, ellipsoid):
+    """Each start the bank gives is strictly inside (19), (23), Q ≻ 0 and (when posed) the
+    ellipsoid bound at its own (ε, ρ_p); most points of the bands get one; ε outside the bands
+    and a λ below LAMBDA_MIN (ρ_p = 100) get none."""
+    E = engine
+    form = E.problem("min_gamma", ellipsoid=ellipsoid)
+    pts = [LMIPoint(e, r) for e, r in POINTS]
+    starts = lmi_start.stage1_starts(E, form, pts)
+    assert starts[-2] is None and starts[-1] is None
+    given = [(pt, s) for pt, s in zip(pts, starts) if s is not None]
+    assert len(given) >= 8, [pt for pt, s in zip(pts, starts) if s is None]
+    for pt, s in given:
+        eigs = _min_eigs(E, form, pt, s)
+        assert min(eigs) > 0, (pt, eigs)
+
+
+def test_stage1_from_a_start_gives_the_same_answers_in_fewer_newton_steps(engine):
+    """The backend's stage 1 with and without the starts: every member optimal, γ*² within
+    1e-6 relative of the other, and fewer Newton steps in all with them."""
+    E = engine
+    form = E.problem("min_gamma")
+    pts = [LMIPoint(e, r) for e, r in POINTS[:8]]
+    S = E.backend.batched(form.problem)
+    ph = np.array([S.sdp.phat(E.assign(form, pt)) for pt in pts])
+    x0 = np.array([np.full(S.sdp.n, np.nan) if s is None else
+                   S.sdp.coordinates(dict(zip([E.Q, E.mu, E.g, *E.Y], s)))
+                   for s in lmi_start.stage1_starts(E, form, pts)])
+    plain, started = S.solve(ph), S.solve(ph, x0)
+    assert np.all(plain.status == 1) and np.all(started.status == 1)
+    np.testing.assert_allclose(started.f0, plain.f0, rtol=1e-6)
+    assert started.iterations.sum() < 0.85 * plain.iterations.sum(), (
+        started.iterations, plain.iterations)
+
+
+def test_rows_with_a_start_are_solved_first_and_returned_in_order(engine):
+    """Reordering the rows (those with a start first) changes no member's answer: each row
+    of a mixed batch equals that row solved in a batch of its own, bit for bit."""
+    E = engine
+    form = E.problem("min_gamma")
+    pts = [LMIPoint(e, r) for e, r in POINTS[:8]]
+    S = E.backend.batched(form.problem)
+    ph = np.array([S.sdp.phat(E.assign(form, pt)) for pt in pts])
+    x0 = np.array([S.sdp.coordinates(dict(zip([E.Q, E.mu, E.g, *E.Y], s)))
+                   for s in lmi_start.stage1_starts(E, form, pts)])
+    x0[::2] = np.nan  # every other row without: the order must be undone
+    mixed = S.solve(ph, x0)
+    for j in range(len(pts)):
+        alone = S.solve(ph[j : j + 1], x0[j : j + 1])
+        np.testing.assert_array_equal(mixed.x[j], alone.x[0])
+        assert mixed.iterations[j] == alone.iterations[0]
