@@ -21,6 +21,7 @@ x ≥ 0 per entry.  Symmetric variables use the basis E_ii, E_ij + E_ji (i < j).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 from dataclasses import dataclass
@@ -47,6 +48,12 @@ class VarMap:
 
     offset: int
     basis: np.ndarray  #: (m, *shape)
+
+    @functools.cached_property
+    def solver(self) -> np.ndarray:
+        """(m, size): the least-squares map from a flattened value to the m coordinates
+        (a pseudo-inverse, once: ``coordinates`` ran 995 lstsq calls in a batch of 100)."""
+        return np.linalg.pinv(self.basis.reshape(len(self.basis), -1).T)
 
 
 @dataclass(frozen=True)
@@ -89,9 +96,7 @@ class AffineSDP:
         for v, val in values.items():
             if v in self.vars:
                 m = self.vars[v]
-                B = m.basis.reshape(len(m.basis), -1).T
-                x[m.offset:m.offset + len(m.basis)] = np.linalg.lstsq(
-                    B, np.asarray(val, float).reshape(-1), rcond=None)[0]
+                x[m.offset:m.offset + len(m.basis)] = m.solver @ np.asarray(val, float).reshape(-1)
         return x
 
     def values(self, x: np.ndarray, read) -> tuple:

@@ -70,11 +70,32 @@ def _leaf_key(v) -> tuple:
     return (np.shape(v), str(dtype), type(sharding).__name__, str(spec))
 
 
+_paths: dict = {}
+
+
 def _path(tree, leaves, statics: dict, name: str) -> Path | None:
-    """Where the program for these arguments is stored (None when the cache is off)."""
+    """Where the program for these arguments is stored (None when the cache is off).
+
+    Memoised on the arguments' structure: its repr and digest took 0.4 ms a call (the LMI
+    solver's statics hold every block's coordinates), 26 calls in a batch of 100 designs."""
     where = cache_dir()
     if where is None:
         return None
+    try:
+        memo = (where, name, tree, tuple((k, type(v), v) for k, v in sorted(statics.items())),
+                tuple(_leaf_key(v) for v in leaves))
+        hash(memo)
+    except TypeError:  # an unhashable static: no memo
+        memo = None
+    if memo is not None and memo in _paths:
+        return _paths[memo]
+    got = _digest_path(where, tree, leaves, statics, name)
+    if memo is not None:
+        _paths[memo] = got
+    return got
+
+
+def _digest_path(where: Path, tree, leaves, statics: dict, name: str) -> Path:
     key = hashlib.sha256(repr((
         _source_digest(), name, sorted(statics.items()), str(tree), [_leaf_key(v) for v in leaves],
         jax.device_count(), jax.default_backend(), bool(jax.config.jax_enable_x64),
