@@ -322,16 +322,38 @@ class LMIEngine:
         coordinates (stage 1 from :mod:`jaxsusp.lmi_start`); it changes where a solve starts,
         never what is accepted.
         """
+        return self.submit_many(form, points, solver, check_hinf, start)()
+
+    def submit_many(self, form: Formulation, points: Sequence[LMIPoint], solver: str = "auto",
+                    check_hinf: bool = True, start: Sequence[Solution | tuple | None] | None = None
+                    ) -> Callable[[], list[Solution]]:
+        """:meth:`solve_many`, begun: the first rung is handed to the backend now (a batched
+        backend's ``submit`` starts it and returns), and the function returned collects its
+        answers, verifies them and walks the rest of the ladder.  A caller can so verify one
+        batch while the backend solves the next (:meth:`jaxsusp.synthesis.DesignProblem.design_many`)."""
         attempts = self.backend.attempts(solver)
         read = [self.Q, self.mu, self.g] + ([] if self.fixed_gains else self.Y)
+        submit = getattr(self.backend, "submit", None)
+        first = None
+        if attempts and points and submit is not None:
+            hint = {} if start is None else {"start": [self._scaled(s) for s in start]}
+            first = submit(form.problem, [self.assign(form, p) for p in points], attempts[0],
+                           read, **hint)
+        return lambda: self._finish(form, points, attempts, read, check_hinf, start, first)
+
+    def _finish(self, form, points, attempts, read, check_hinf, start, first) -> list[Solution]:
+        """The ladder of :meth:`submit_many`, from its first rung's pending answers (or None)."""
         st = [dict(done=None, notes=[], first=None, infeasible=False, t=0.0) for _ in points]
         pending = list(range(len(points)))
         for att in attempts:
             if not pending:
                 break
-            hint = {} if start is None else {"start": [self._scaled(start[i]) for i in pending]}
-            answers = self.backend.solve(form.problem, [self.assign(form, points[i])
-                                                        for i in pending], att, read, **hint)
+            if first is not None:  # the first rung, submitted for every point
+                answers, first = first(), None
+            else:
+                hint = {} if start is None else {"start": [self._scaled(start[i]) for i in pending]}
+                answers = self.backend.solve(form.problem, [self.assign(form, points[i])
+                                                            for i in pending], att, read, **hint)
             t0 = time.perf_counter()
             solved = [(i, ans) for i, ans in zip(pending, answers)
                       if ans.outcome is TryOutcome.SOLVED]

@@ -100,8 +100,9 @@ class AffineSDP:
         return x
 
     def values(self, x: np.ndarray, read) -> tuple:
-        """The variables in ``read`` at the coordinates x (n,)."""
-        return tuple(np.tensordot(x[m.offset:m.offset + len(m.basis)], m.basis, 1)
+        """The variables in ``read`` at the coordinates x (n,), or stacked (B, *shape) each
+        for a stack x (B, n)."""
+        return tuple(np.tensordot(x[..., m.offset:m.offset + len(m.basis)], m.basis, 1)
                      for m in (self.vars[v] for v in read))
 
 

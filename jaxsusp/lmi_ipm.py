@@ -10,10 +10,10 @@ parameter assignments every member then runs the same fixed-shape iteration:
   member INFEASIBLE once the barrier's dual bound s − 2m/t at a centred point is > 0;
 * phase 2: Newton on t·f₀(x) − Σ_k log det F_k(x) − Σ log(box² − x_i²) (−log det G is itself
   a barrier term), t multiplied by :attr:`IPMOptions.mu` at each centred point, until the
-  duality-gap bound m/t (m = Σ block sizes + 2n) is below ``tol·(1 + |f₀|)``.  The box
-  (1e7, scaled coordinates) is there because the min-γ set is unbounded in (Q, Y), where
-  Newton would otherwise drift without end; on a flat optimum it moves γ* by < 1e-3 from
-  Clarabel's (measured: at most 8.7e-4 relative on 200 points).  The stage-2 log det Q̃ has
+  duality-gap bound m/t (m = Σ block sizes + 2n) is below ``tol·(1 + |f₀|)``
+  (``tol_logdet`` for a −log det G objective).  The box (1e7, scaled coordinates) is there
+  because the min-γ set is unbounded in (Q, Y), where Newton would otherwise drift without
+  end; on a flat optimum it moves γ* by < 1e-3 from Clarabel's (measured: at most 8.7e-4 relative on 200 points).  The stage-2 log det Q̃ has
   no maximum at all (it grows by ln 10 per decade of the box, along Q̃₀₀): there the box
   decides the answer (``experiments/bench_lmi.py --box-sweep``).
 * a solve may start from a given strictly feasible point (stage 2 from the verified stage-1
@@ -33,8 +33,10 @@ point of the posed LMIs; the engine verifies it independently and falls back to 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from functools import partial
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -61,6 +63,12 @@ class IPMOptions:
     #: 1e-8, mu 100: 91/105 stage 1.  A batch runs as long as its slowest member (vmap), so the
     #: maximum is what costs
     tol: float = 1e-5
+    #: the same for a −log det G objective (stage 2's logdet criteria), whose optimum the box
+    #: decides anyway; None: ``tol``.  Stage 2 (logdet) on 96 points of the search's range,
+    #: Newton steps summed over chunks: 392 at 1e-5, 356 at 1e-4, 332 at 3e-4, 320 at 1e-3
+    #: (log det Q̃ within 1e-4 relative of the 1e-5 answers at 1e-4).  A looser stage 1 made
+    #: stage 2 slower: tol 1e-4 for both, 493 + 415 against 530 + 392
+    tol_logdet: float | None = 1e-4
     mu: float = 10.0  #: t ← mu·t at each centred point
     #: centred when the Newton decrement λ² < center.  Measured at (0.3, 1e-7), stage 1: 1e-2
     #: never centred within 400 steps (the min-γ set is unbounded in Q, Y: on such a ray λ
@@ -173,6 +181,8 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
             return by_gap
         return jnp.where(two, jnp.minimum(t0, opts.t0_max_logdet), by_gap)
 
+    tol = opts.tol if G is None or opts.tol_logdet is None else opts.tol_logdet
+
     def body(state):
         z, t, it, itp, _, two, fresh = state
         R = jnp.where(two, R2, R1)
@@ -194,7 +204,7 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
         centred = dec2 < opts.center
         new = jnp.where(
             two,
-            jnp.where((dec2 < opts.center_final) & (gap <= opts.tol * (1.0 + jnp.abs(fv))),
+            jnp.where((dec2 < opts.center_final) & (gap <= tol * (1.0 + jnp.abs(fv))),
                       OPTIMAL, RUNNING),
             jnp.where(z[-1] < 0.0, OPTIMAL,
                       jnp.where(centred & (z[-1] - 2.0 * gap > 0.0), INFEASIBLE, RUNNING)))
@@ -299,6 +309,11 @@ CHUNK = 8
 MAX_FACTOR_BYTES = 120_000
 
 
+#: Whose turn it is among the host's devices: batches in flight side by side (submitted one
+#: after the other) go on dealing their chunks in turn, instead of each beginning at the first
+_TURN = itertools.count()
+
+
 @dataclass(frozen=True)
 class Result:
     """A batch's raw outcome: x (B, n), status (B,) codes, Newton steps (B,), f₀ (B,)."""
@@ -335,6 +350,11 @@ class BatchedSDP:
         search's range in one process, 3 interleaved runs: 99–104 designs/s against 51–54 with
         the chunks one after the other on one device; XLA ran each chunk on one core).
         """
+        return self.submit(phat, start)()
+
+    def submit(self, phat: np.ndarray, start: np.ndarray | None = None) -> Callable[[], Result]:
+        """:meth:`solve`, begun: every chunk is dispatched now, and the function returned
+        waits for them (JAX runs the dispatched programs asynchronously)."""
         phat = np.asarray(phat, float)
         start = (np.full((len(phat), self.sdp.n), np.nan) if start is None
                  else np.asarray(start, float))
@@ -344,14 +364,21 @@ class BatchedSDP:
         # 673 and 716 in this order, 798 and 808 in the given one, 846 and 848 without starts
         order = np.argsort(~np.all(np.isfinite(start), axis=1), kind="stable")
         back = np.argsort(order)
-        res = self._solve_rows(phat[order], start[order])
-        return Result(res.x[back], res.status[back], res.iterations[back], res.f0[back])
+        wait = self._submit_rows(phat[order], start[order])
 
-    def _solve_rows(self, phat: np.ndarray, start: np.ndarray) -> Result:
+        def result() -> Result:
+            res = wait()
+            return Result(res.x[back], res.status[back], res.iterations[back], res.f0[back])
+        return result
+
+    def _submit_rows(self, phat: np.ndarray, start: np.ndarray) -> Callable[[], Result]:
         devices = jax.local_devices()
         pending = [self._dispatch(phat[k : k + CHUNK], start[k : k + CHUNK],
-                                  devices[(k // CHUNK) % len(devices)])
+                                  devices[next(_TURN) % len(devices)])
                    for k in range(0, len(phat), CHUNK)]
+        return lambda: self._gather(pending)
+
+    def _gather(self, pending) -> Result:
         parts = [self._collect(*p) for p in pending]
         if not parts:
             n = self.sdp.n

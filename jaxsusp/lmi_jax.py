@@ -31,6 +31,7 @@ class JaxBackend:
         self.opts = opts
         self._cvxpy = CvxpyBackend()
         self._compiled: dict = {}  # id(problem) → (problem, BatchedSDP or the reason why not)
+        self._collected = 0.0  # when the last batch's answers were collected
 
     def attempts(self, solver: str) -> Sequence[Attempt]:
         name = "AUTO" if solver is None else str(solver).upper()
@@ -54,12 +55,22 @@ class JaxBackend:
     def solve(self, problem, assignments, attempt, read, start=None) -> list[Answer]:
         """One rung for all assignments; ``start`` (optional): per assignment, values of
         ``read`` (or None) to begin phase 2 from where they are strictly feasible."""
+        return self.submit(problem, assignments, attempt, read, start)()
+
+    def submit(self, problem, assignments, attempt, read, start=None):
+        """:meth:`solve`, begun: the JAX rung's chunks are dispatched to the devices now, and
+        the function returned waits for them (cvxpy's rungs run when it is called).
+
+        Each answer's ``seconds`` is its share of the wall time from the later of this call
+        and the previous collection to its own collection, so that batches in flight side by
+        side are not counted twice."""
         if attempt.solver != "JAX":
-            return self._cvxpy.solve(problem, assignments, attempt, read)
+            return lambda: self._cvxpy.solve(problem, assignments, attempt, read)
         t0 = time.perf_counter()
         S = self.batched(problem)
         if isinstance(S, str):
-            return [Answer(TryOutcome.FAILED, f"unsupported formulation ({S})")] * len(assignments)
+            out = [Answer(TryOutcome.FAILED, f"unsupported formulation ({S})")] * len(assignments)
+            return lambda: out
         rows = []
         for a in assignments:
             try:
@@ -70,13 +81,19 @@ class JaxBackend:
         for j, vals in enumerate(start or []):
             if vals is not None:
                 x0[j] = S.sdp.coordinates(dict(zip(read, vals)))
-        res = S.solve(np.array(rows).reshape(len(rows), -1), x0)
-        dt = (time.perf_counter() - t0) / max(len(assignments), 1)  # the batch's share
+        wait = S.submit(np.array(rows).reshape(len(rows), -1), x0)
+        return lambda: self._answers(S, wait(), t0, len(assignments), read)
+
+    def _answers(self, S, res, t0: float, n: int, read) -> list[Answer]:
+        now = time.perf_counter()
+        dt = (now - max(t0, self._collected)) / max(n, 1)  # the batch's share
+        self._collected = now
         out = []
-        for x, st, it in zip(res.x, res.status, res.iterations):
+        stacked = S.sdp.values(res.x, read)  # one product per variable for the whole batch
+        for j, (st, it) in enumerate(zip(res.status, res.iterations)):
             word = f"{_WORDS.get(int(st), 'failed')} ({int(it)} Newton steps)"
             if st == OPTIMAL:
-                out.append(Answer(TryOutcome.SOLVED, word, S.sdp.values(x, read), dt))
+                out.append(Answer(TryOutcome.SOLVED, word, tuple(v[j] for v in stacked), dt))
             else:
                 out.append(Answer(TryOutcome.INFEASIBLE if st == INFEASIBLE else
                                   TryOutcome.FAILED, word, seconds=dt))

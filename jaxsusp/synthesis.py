@@ -167,6 +167,10 @@ def _certificate(s: Solution) -> dict:
 # Clients of the engine
 
 
+#: Batches of at least this many points are solved in two parts (:meth:`DesignProblem.design_many`)
+PIPELINE_MIN = 32
+
+
 class DesignProblem:
     """The two-stage design on one plant and scaling; build once, call :meth:`design` often."""
 
@@ -227,17 +231,30 @@ class DesignProblem:
             raise InputError(f"delta must be a finite number >= 0, got {delta}")
         E, ell = self.engine, bool(ellipsoid_in_region)
         f1, p1 = E.problem("min_gamma", ellipsoid=ell), [LMIPoint(e, r) for e, r in pts]
+        f2 = self._stage2(criterion, ell) if criterion != "min_gamma" else None
         # the barrier method can skip phase 1 from a reference point (cvxpy would ignore it)
-        first = lmi_start.stage1_starts(E, f1, p1) if E.backend.name == "jax" else None
-        s1s = E.solve_many(f1, p1, solver, check_hinf, start=first)
-        # The cap is built on the solver's γ*, not the reported one: the margin is a report.
-        todo = [j for j, s in enumerate(s1s) if s.verified] if criterion != "min_gamma" else []
-        s2s = {}
-        if todo:
-            s2s = dict(zip(todo, E.solve_many(
-                self._stage2(criterion, ell),
-                [LMIPoint(*pts[j], gamma_cap=(1.0 + deltas[j]) * s1s[j].gamma_solver)
-                 for j in todo], solver, check_hinf, start=[s1s[j] for j in todo])))
+        first = (lmi_start.stage1_starts(E, f1, p1) if E.backend.name == "jax"
+                 else [None] * len(p1))
+        # In parts, each stage submitted before the last one's answers are verified, so that a
+        # batched backend solves one part while the other is checked (the answers are each
+        # point's own either way)
+        parts = [k for k in np.array_split(np.arange(len(pts)), 1 + (len(pts) >= PIPELINE_MIN))
+                 if len(k)]
+        stage1 = [E.submit_many(f1, [p1[j] for j in k], solver, check_hinf,
+                                start=[first[j] for j in k]) for k in parts]
+        s1s, s2s, stage2 = [None] * len(pts), {}, []
+        for k, wait in zip(parts, stage1):
+            s1s_k = wait()
+            for j, s in zip(k, s1s_k):
+                s1s[j] = s
+            # The cap is built on the solver's γ*, not the reported one: the margin is a report.
+            todo = [j for j, s in zip(k, s1s_k) if s.verified] if f2 is not None else []
+            if todo:
+                stage2.append((todo, E.submit_many(
+                    f2, [LMIPoint(*pts[j], gamma_cap=(1.0 + deltas[j]) * s1s[j].gamma_solver)
+                         for j in todo], solver, check_hinf, start=[s1s[j] for j in todo])))
+        for todo, wait in stage2:
+            s2s.update(zip(todo, wait()))
         return [self._result(pts[j][0], pts[j][1], s1s[j], s2s.get(j), criterion,
                              float(deltas[j]), ell) for j in range(len(pts))]
 

@@ -209,8 +209,8 @@ def test_a_poisoned_member_leaves_the_others_alone(stage1):
 
 
 def test_chunks_run_on_every_device_with_the_answers_of_one(stage1, monkeypatch):
-    """A batch of two chunks puts its second on the second host device (when there is one)
-    and gets there the same answers as the first chunk's program gets on the first device."""
+    """A batch of two chunks puts them on two host devices (when there are two) and gets on
+    the second the same answers as the first chunk's program gets on the first."""
     import jax
     from jaxsusp import lmi_ipm
 
@@ -220,7 +220,7 @@ def test_chunks_run_on_every_device_with_the_answers_of_one(stage1, monkeypatch)
     monkeypatch.setattr(lmi_ipm.BatchedSDP, "_dispatch",
                         lambda self, p, s, d: placed.append(d) or dispatch(self, p, s, d))
     both = S.solve(np.concatenate([ph[::-1], ph]))  # chunk 1: reversed order, chunk 2: as solved before
-    assert placed == [jax.local_devices()[k % jax.local_device_count()] for k in range(2)]
+    assert len(placed) == 2 and len(set(placed)) == min(2, jax.local_device_count())
     np.testing.assert_array_equal(both.status[8:], res.status)
     np.testing.assert_array_equal(both.x[8:], res.x)
     np.testing.assert_allclose(both.x[:8][::-1], res.x, rtol=0, atol=1e-9 * np.max(np.abs(res.x)))
