@@ -260,7 +260,7 @@ class LMIEngine:
 
     def verify_many(self, cands: Sequence[dict], points: Sequence[LMIPoint], *,
                     check_hinf: bool = True, ellipsoid: bool = False) -> list[Verification]:
-        """:meth:`verify` of many candidates (:meth:`_candidate` dicts) at once; one alone
+        """:meth:`verify` of many candidates (:meth:`_candidates` dicts) at once; one alone
         goes through :meth:`verify` itself (the same implementation, unstacked)."""
         if not cands:
             return []
@@ -277,21 +277,36 @@ class LMIEngine:
                                  check_hinf=check_hinf,
                                  force_region=self.force_region if ellipsoid else None)
 
-    def _candidate(self, pt: LMIPoint, values: tuple) -> dict:
-        """Scaled solver values → original coordinates, with the gains that will be shipped."""
+    def _candidates(self, pts: Sequence[LMIPoint], values: Sequence[tuple]) -> list[dict]:
+        """Scaled solver values → original coordinates, with the gains that will be shipped
+        (one stacked solve for the batch: 200 single solves took 9 ms of a 100-design batch)."""
+        if not values:
+            return []
         T = self.T
-        Qt, mu, g, *Ys = values
-        Q = T[:, None] * 0.5 * (Qt + Qt.T) * T[None, :]
+        Qt = np.array([v[0] for v in values], float)
+        Q = T[None, :, None] * 0.5 * (Qt + np.swapaxes(Qt, 1, 2)) * T[None, None, :]
         if self.fixed_gains:
-            K = np.asarray(pt.K, float).reshape(2, 6)
+            K = np.array([np.asarray(pt.K, float).reshape(2, 6) for pt in pts])
         else:  # K_i = Y_i Q⁻¹ (Q symmetric: solve Q·K_iᵀ = Y_iᵀ); Y is then re-formed from K
+            Y = np.array([np.vstack([Yi * T[None, :] for Yi in v[3:]]) for v in values], float)
             try:
-                K = np.linalg.solve(Q, np.vstack([Y * T[None, :] for Y in Ys]).T).T
-            except np.linalg.LinAlgError:  # a singular Q is no certificate: let the check say so
-                K = np.full((2, 6), np.nan)
-        g_sol = float(np.sqrt(max(float(g), 0.0)))
-        return dict(Q=Q, K=K, Y=K @ Q, mu=float(mu), gamma_solver=g_sol,
-                    gamma=g_sol * (1.0 + GAMMA_MARGIN))
+                K = np.swapaxes(np.linalg.solve(Q, np.swapaxes(Y, 1, 2)), 1, 2)
+            except np.linalg.LinAlgError:  # one singular Q: each alone, that one without gains
+                K = np.array([self._gains(Qj, Yj) for Qj, Yj in zip(Q, Y)])
+        out = []
+        for Qj, Kj, v in zip(Q, K, values):
+            g_sol = float(np.sqrt(max(float(v[2]), 0.0)))
+            out.append(dict(Q=Qj, K=Kj, Y=Kj @ Qj, mu=float(v[1]), gamma_solver=g_sol,
+                            gamma=g_sol * (1.0 + GAMMA_MARGIN)))
+        return out
+
+    @staticmethod
+    def _gains(Q, Y) -> np.ndarray:
+        """K = Y Q⁻¹ (2, 6); NaN for a singular Q, which is no certificate: the check says so."""
+        try:
+            return np.linalg.solve(Q, Y.T).T
+        except np.linalg.LinAlgError:
+            return np.full((2, 6), np.nan)
 
     def _scaled(self, s: Solution | tuple | None) -> tuple | None:
         """A verified solution's (Q̃, μ, g, Ỹ...) in the solver's coordinates (or None); a
@@ -357,7 +372,7 @@ class LMIEngine:
             t0 = time.perf_counter()
             solved = [(i, ans) for i, ans in zip(pending, answers)
                       if ans.outcome is TryOutcome.SOLVED]
-            cands = [self._candidate(points[i], ans.values) for i, ans in solved]
+            cands = self._candidates([points[i] for i, _ in solved], [a.values for _, a in solved])
             checks = self.verify_many(cands, [points[i] for i, _ in solved],
                                       check_hinf=check_hinf, ellipsoid=form.ellipsoid)
             t_check = (time.perf_counter() - t0) / max(len(solved), 1)  # each one's share

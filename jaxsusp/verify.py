@@ -119,7 +119,7 @@ def hinf_norm(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1e
     return float(best[0]) if A.ndim == 2 else best
 
 
-def hinf_norms(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1e5):
+def hinf_norms(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1e5, eig=None):
     """:func:`hinf_norm` of N stacks at once: A (N, L, n, n) → (N, L), one grid per stack.
 
     Each stack's grid is the one :func:`hinf_norm` would build for it alone (padded to a common
@@ -136,7 +136,9 @@ def hinf_norms(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1
     """
     A = np.asarray(A, dtype=float)
     N, L, n = A.shape[0], A.shape[1], A.shape[-1]
-    lam, V = np.linalg.eig(A.reshape(N * L, n, n))
+    # ``eig``: numpy's (eigenvalues, eigenvectors) of A, when the caller has them already
+    lam, V = np.linalg.eig(A.reshape(N * L, n, n)) if eig is None else (
+        eig[0].reshape(N * L, n), eig[1].reshape(N * L, n, n))
     w, size = _grids(lam.reshape(N, L * n), n_grid, w_min, w_max)
     w, size = np.repeat(w, L, axis=0), np.repeat(size, L)  # each loop on its stack's grid
     A2 = A.reshape(N * L, n, n)
@@ -169,9 +171,12 @@ MODAL_MAX_COND = 1e8
 MODAL_RTOL = 1e-9
 
 
-def hinf_norms_direct(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1e5):
+def hinf_norms_direct(A, B, C, n_grid: int = 400, w_min: float = 1e-2, w_max: float = 1e5,
+                      eig=None):
     """:func:`hinf_norms` by a complex solve of (jωI − A)x = B at every (loop, ω) of the same
-    grid and zooms (the previous implementation; the modal sweep's fallback and reference)."""
+    grid and zooms (the previous implementation; the modal sweep's fallback and reference).
+    ``eig`` is accepted to be called like :func:`hinf_norms`, and not used: this reference
+    computes its own eigenvalues."""
     A = np.asarray(A, dtype=float)
     N, L, n = A.shape[0], A.shape[1], A.shape[-1]
     lam = np.linalg.eigvals(A.reshape(N * L, n, n))
@@ -210,7 +215,9 @@ def _sweep(gain, w, size):
     r = np.arange(K)
     g = np.where(np.isnan(w), -np.inf, gain(np.nan_to_num(w)))
     best = g[r, g.argmax(axis=1)]
-    order = np.argsort(g, axis=1)
+    # the four largest of each row, largest first (a partition, not a sort of every row)
+    top4 = np.argpartition(g, -4, axis=1)[:, -4:]
+    order = np.take_along_axis(top4, np.argsort(np.take_along_axis(g, top4, 1), axis=1), 1)
     peaks = np.empty((K, 4))
     for k in range(4):  # zoom around each loop's k-th largest grid value
         idx = order[:, -1 - k]
@@ -354,14 +361,15 @@ def _verify_many(A_list, B1, B2, C, ulim, Q, K, Y, mu, gamma, eps, rho, check_hi
     ok = np.array([finite[j] and not reasons[j] for j in range(N)], bool)
     if ok.any():
         loops = _frozen_stack(A_list, B2, Ks[ok], eps[ok])
-        max_re[ok] = np.linalg.eigvals(loops).real.max(axis=(1, 2))
+        lam, vec = np.linalg.eig(loops) if check_hinf else (np.linalg.eigvals(loops), None)
+        max_re[ok] = lam.real.max(axis=(1, 2))
         stable = ok.copy()
         stable[ok] = max_re[ok] < 0
         for j in np.flatnonzero(ok & ~stable):
             reasons[j].append(f"frozen closed loop not Hurwitz (max Re {max_re[j]:.3g})")
         if check_hinf and stable.any():
-            hinf[stable] = hinf_norms(_frozen_stack(A_list, B2, Ks[stable], eps[stable]),
-                                      B1, C).max(axis=1)
+            sub = stable[ok]  # the sweep reuses the eigenvectors of the stability check
+            hinf[stable] = hinf_norms(loops[sub], B1, C, eig=(lam[sub], vec[sub])).max(axis=1)
             for j in np.flatnonzero(stable):
                 if not hinf[j] <= gamma[j] * (1.0 + HINF_RTOL):  # a sweep can only reject (NaN too)
                     reasons[j].append(f"swept H-inf norm {hinf[j]:.6g} exceeds gamma "

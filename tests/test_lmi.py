@@ -123,14 +123,15 @@ def test_verification_uses_the_shipped_gains(monkeypatch):
     assert not E.verify(good.Q, K_bad, good.mu, good.gamma, *PAPER).ok
     assert not holds(good.Q, K_bad, good.mu, good.gamma, *PAPER, hinf=False)
 
-    real_candidate = LMIEngine._candidate
+    real_candidates = LMIEngine._candidates
 
-    def perturbed(self, point, values):
-        c = real_candidate(self, point, values)
-        c["K"] = c["K"] * (1 + 1e-4)
-        return c
+    def perturbed(self, points, values):
+        out = real_candidates(self, points, values)
+        for c in out:
+            c["K"] = c["K"] * (1 + 1e-4)
+        return out
 
-    monkeypatch.setattr(LMIEngine, "_candidate", perturbed)
+    monkeypatch.setattr(LMIEngine, "_candidates", perturbed)
     bad = E.solve(E.problem(), pt)
     assert len(bad.notes) >= 1  # the first rung's point, verified above, is now refused
     if bad.verified:  # a later rung's point may leave room for the perturbation
