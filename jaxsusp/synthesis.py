@@ -26,6 +26,7 @@ import cvxpy as cp
 import numpy as np
 
 from . import lmi_start
+from .lmi_backends import batch_rows
 from .criteria import CRITERIA, DEFAULT_CRITERION, DEFAULT_DELTA, ride_weight  # noqa: F401 (API)
 from .errors import InputError, SolverError
 from .lmi import (DEFAULT_SCALING, ETA, GAMMA_MARGIN, REF_SCALING, SOLVERS,  # noqa: F401 (API)
@@ -235,11 +236,17 @@ class DesignProblem:
         # the barrier method can skip phase 1 from a reference point (cvxpy would ignore it)
         first = (lmi_start.stage1_starts(E, f1, p1) if E.backend.name == "jax"
                  else [None] * len(p1))
-        # In parts, each stage submitted before the last one's answers are verified, so that a
-        # batched backend solves one part while the other is checked (the answers are each
-        # point's own either way)
-        parts = [k for k in np.array_split(np.arange(len(pts)), 1 + (len(pts) >= PIPELINE_MIN))
-                 if len(k)]
+        # In two parts, each stage submitted before the last one's answers are verified, so
+        # that a batched backend solves one part while the other is checked (the answers are
+        # each point's own either way); cut at a multiple of the backend's batch rows, so that
+        # the parts fill as many chunks as the whole batch would (100: 48 + 52, 13 chunks).
+        # In the order of ρ_p: a chunk runs as long as its slowest member, and points of like
+        # ρ_p took like numbers of Newton steps (stage 1 from the starts, 192 points, summed
+        # over chunks: 1001 against 1043 on the search's range, 1277 against 1375 on the GA's)
+        rows = batch_rows(E.backend.name)
+        cut = rows * round(len(pts) / (2 * rows)) if len(pts) >= PIPELINE_MIN else 0
+        order = np.argsort([r for _, r in pts], kind="stable")
+        parts = [k for k in (order[:cut], order[cut:]) if len(k)]
         stage1 = [E.submit_many(f1, [p1[j] for j in k], solver, check_hinf,
                                 start=[first[j] for j in k]) for k in parts]
         s1s, s2s, stage2 = [None] * len(pts), {}, []
