@@ -80,9 +80,11 @@ class IPMOptions:
     #: against 58/90 at 1.0, and moved log det Q̃ by at most 4.5e-8 (the slow steps were a
     #: drift along a flat valley in Ỹ at the optimum's f₀)
     center_final: float = 4.0
-    #: for a −log det G objective, t₀ is at most this.  From the stage-1 point (Q̃₀₀ near the
-    #: box) the B&V t₀ was 547, and centring crept along a ray with λ = 1.738 ≈ √3 for 300 steps
-    #: (f₀ down 0.004 a step); from t₀ ≤ 1 it first moves to the analytic centre: optimal in 54
+    #: for a −log det G objective, t₀ is this.  From the stage-1 point (Q̃₀₀ near the box) the
+    #: B&V t₀ was 547, and centring crept along a ray with λ = 1.738 ≈ √3 for 300 steps (f₀
+    #: down 0.004 a step); from t₀ ≤ 1 it first moves to the analytic centre: optimal in 54.
+    #: The B&V t₀ capped at this was this on all of 96 points of the search's range; on the
+    #: GA's, this constant took 361 Newton steps summed over chunks against 368
     t0_max_logdet: float = 1.0
     max_iter: int = 300  #: Newton steps per phase
     box1: float = 1e4  #: phase 1's box |x_i| < box1 (any interior point will do)
@@ -173,13 +175,10 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
         # the analytic centre of a wide box phase 1 wandered for 30 steps, and phase 2 then
         # started from γ² ≈ 8e5.  Not for −log det G: |f₀| says nothing of the distance to the
         # optimum there (at (0.3, 1e-4) that rule forced t₀ = 450 at log det Q̃ 23.7, 12 below
-        # the box's optimum, and centring crept 0.02 a Newton step for 300 steps); there t₀ is
-        # capped instead (t0_max_logdet)
+        # the box's optimum, and centring crept 0.02 a Newton step for 300 steps); there phase
+        # 2 begins at t0_max_logdet instead (in ``body``)
         by_gap = jnp.maximum(t0, m / (opts.t0_gap * (1.0 + jnp.abs(fv))))
-        by_gap = jnp.where(two, by_gap, opts.t0_phase1 * by_gap)
-        if G is None:
-            return by_gap
-        return jnp.where(two, jnp.minimum(t0, opts.t0_max_logdet), by_gap)
+        return jnp.where(two, by_gap, opts.t0_phase1 * by_gap)
 
     tol = opts.tol if G is None or opts.tol_logdet is None else opts.tol_logdet
 
@@ -192,13 +191,21 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
         # Hessian is 0), the Newton step at every t (d = t·a + b).  XLA did not merge the
         # factorisations of the same matrix that t_start made apart: stage 1 ran 9 Cholesky
         # factorisations per Newton step, 7 with this.
-        ab = newton_step(bH, jnp.stack([fg, bg], 1))
-        t = jnp.where(fresh, t_start(fv, fg, ab[:, 0], ab[:, 1], two), t)
         if G is None:
+            ab = newton_step(bH, jnp.stack([fg, bg], 1))
+            t = jnp.where(fresh, t_start(fv, fg, ab[:, 0], ab[:, 1], two), t)
             step = lambda t: t * ab[:, 0] + ab[:, 1]  # noqa: E731
         else:
+            # A −log det objective's Hessian depends on t, so the step at t and the step at
+            # the next t factor two matrices.  Phase 2 begins at t0_max_logdet, which is known
+            # before any factorisation; phase 1 (f₀ = s, ∇²f₀ = 0) factors the barrier's
+            # Hessian whatever t is.  One factorisation then gives t₀ and the step at t:
+            # two a Newton step instead of three
+            t = jnp.where(fresh & two, opts.t0_max_logdet, t)
+            ab = newton_step(t * fH + bH, jnp.stack([fg, bg], 1))
+            t = jnp.where(fresh & ~two, t_start(fv, fg, ab[:, 0], ab[:, 1], two), t)
             step = lambda t: newton_step(t * fH + bH, t * fg + bg)  # noqa: E731
-        d = step(t)
+        d = t * ab[:, 0] + ab[:, 1]
         gap = m / t
         dec2 = -(t * fg + bg) @ d
         centred = dec2 < opts.center
