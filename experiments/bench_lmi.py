@@ -15,7 +15,8 @@ run on the same points (the search's range ε ∈ [0.05, 0.95], log10 ρ_p ∈ [
 paper's region): ``design_many`` with ``backend="jax"`` (the barrier method, Clarabel for
 what it does not verify) and with ``backend="cvxpy"``, both in this one process; per point
 the relative difference of γ* and of the stage-2 optimum (log det Q̃, scaled coordinates) and
-whether the verdicts agree; the JAX time with and without its compilation.
+whether the verdicts agree; the JAX time with and without its compilation (``--repeats``
+timed runs after the compiling one: the best, and the median beside it).
 
 Prints a table and the device, writes ``results/bench_lmi.json``; ``--json`` prints one JSON
 line; ``--quick`` is short.
@@ -60,8 +61,11 @@ def _rel(a, b) -> float:
     return float(abs(a - b) / max(abs(b), 1e-300))
 
 
-def compare_jax(pts, criterion: str = "logdet", box_logdet: float | None = None) -> dict:
-    """design_many with backend jax vs cvxpy on the same points, side by side.
+def compare_jax(pts, criterion: str = "logdet", box_logdet: float | None = None,
+                repeats: int = 1) -> dict:
+    """design_many with backend jax vs cvxpy on the same points, side by side; the JAX call
+    timed ``repeats`` times after its compiling call (the best kept, as in bench_sim, and
+    the median reported beside it), cvxpy's once.
 
     ``box_logdet``: the JAX rung's box for a log-det objective (None: its default, the box of
     stage 1).  logdet_travel's bound Q̃₀₀ ≤ 64/ρ_p exceeds the default box 1e7 below
@@ -76,9 +80,12 @@ def compare_jax(pts, criterion: str = "logdet", box_logdet: float | None = None)
     t = time.perf_counter()
     J.design_many(eps, rho, criterion)  # compiles (one shape per stage and batch bucket)
     t_first = time.perf_counter() - t
-    t = time.perf_counter()
-    rj = J.design_many(eps, rho, criterion)
-    t_jax = time.perf_counter() - t
+    times = []
+    for _ in range(max(1, repeats)):
+        t = time.perf_counter()
+        rj = J.design_many(eps, rho, criterion)
+        times.append(time.perf_counter() - t)
+    t_jax, t_med = min(times), float(np.median(times))
     C.design_many(eps[:1], rho[:1], criterion)  # cvxpy's compile outside the clock
     t = time.perf_counter()
     rc = C.design_many(eps, rho, criterion)
@@ -105,6 +112,8 @@ def compare_jax(pts, criterion: str = "logdet", box_logdet: float | None = None)
         "jax_seconds": round(t_jax, 3), "jax_seconds_with_compile": round(t_first, 3),
         "cvxpy_seconds": round(t_cvx, 3),
         "jax_verified_per_s": round(n_ok_j / t_jax, 2),
+        "jax_verified_per_s_median": round(n_ok_j / t_med, 2),
+        "jax_timed_runs": len(times),
         "cvxpy_verified_per_s": round(n_ok_c / t_cvx, 2),
         "verdict_agreement": float(np.mean([a.verified == b.verified for a, b in zip(rj, rc)])),
         "gamma_star_rel_diff_max": max(d_gamma, default=None),
@@ -232,9 +241,12 @@ def main(argv=None) -> int:
                          "a maximum, so its stage-2 difference to Clarabel means something")
     ap.add_argument("--box-logdet", type=float, default=None,
                     help="the JAX rung's box for a log-det objective (default: stage 1's 1e7)")
+    ap.add_argument("--repeats", type=int, help="timed JAX runs per comparison after the "
+                    "compiling one, best kept and median reported (default 3; --quick 1)")
     ap.add_argument("--box-sweep", action="store_true",
                     help="only: stage 2 at (0.3, 1e-4) by the JAX rung for boxes 1e6, 1e7, 1e8")
     args = ap.parse_args(argv)
+    repeats = args.repeats or (1 if args.quick else 3)
     if args.box_sweep:
         rows = box_sweep()
         for r in rows:
@@ -272,12 +284,12 @@ def main(argv=None) -> int:
             if args.criteria is None else tuple(args.criteria.split(","))
         for criterion in crits if region == "search" else ("logdet",):
             r = {"region": region, **compare_jax(points(n_cmp, 1, er, lr), criterion,
-                                                 args.box_logdet)}
+                                                 args.box_logdet, repeats)}
             jax_rows.append(r)
             if not args.json:
                 print(f"jax vs cvxpy, {region}, {criterion} ({r['designs']} points): "
-                      f"{r['jax_verified_per_s']} vs {r['cvxpy_verified_per_s']} verified "
-                      f"designs/s; verdicts agree {r['verdict_agreement']:.0%}; gamma* rel diff "
+                      f"{r['jax_verified_per_s']} (median {r['jax_verified_per_s_median']}) vs "
+                      f"{r['cvxpy_verified_per_s']} verified designs/s; verdicts agree {r['verdict_agreement']:.0%}; gamma* rel diff "
                       f"max {r['gamma_star_rel_diff_max']}, stage 2 max "
                       f"{r['stage2_rel_diff_max']}; rungs {r['jax_rungs']}")
     out = {"workers": workers, "quick": args.quick, "device": device, "rows": rows,

@@ -168,8 +168,22 @@ def _certificate(s: Solution) -> dict:
 # Clients of the engine
 
 
-#: Batches of at least this many points are solved in two parts (:meth:`DesignProblem.design_many`)
+#: Batches of at least PIPELINE_MIN points are solved in PIPELINE_PARTS parts
+#: (:meth:`DesignProblem.design_many`).  bench_lmi's search range, 100 two-stage designs, two
+#: interleaved rounds, best of 3: 509.6 and 510.5 verified designs/s in three parts, 494.3 and
+#: 486.2 in two, 508.7 and 504.4 in four
 PIPELINE_MIN = 32
+PIPELINE_PARTS = 3
+
+
+def _parts(order: np.ndarray, rows: int) -> list[np.ndarray]:
+    """``order`` cut into PIPELINE_PARTS runs of whole multiples of ``rows`` (the last takes
+    the rest), or one run below PIPELINE_MIN points."""
+    if len(order) < PIPELINE_MIN:
+        return [order]
+    per = rows * max(1, round(len(order) / (PIPELINE_PARTS * rows)))
+    cuts = [min(k * per, len(order)) for k in range(PIPELINE_PARTS)] + [len(order)]
+    return [order[a:b] for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
 
 
 class DesignProblem:
@@ -236,17 +250,15 @@ class DesignProblem:
         # the barrier method can skip phase 1 from a reference point (cvxpy would ignore it)
         first = (lmi_start.stage1_starts(E, f1, p1) if E.backend.name == "jax"
                  else [None] * len(p1))
-        # In two parts, each stage submitted before the last one's answers are verified, so
-        # that a batched backend solves one part while the other is checked (the answers are
-        # each point's own either way); cut at a multiple of the backend's batch rows, so that
-        # the parts fill as many chunks as the whole batch would (100: 48 + 52, 13 chunks).
+        # In parts, each stage submitted before the last one's answers are verified, so that
+        # a batched backend solves one part while another is checked (the answers are each
+        # point's own either way); cut at multiples of the backend's batch rows, so that the
+        # parts fill as many chunks as the whole batch would (100: 32 + 32 + 36, 13 chunks).
         # In the order of ρ_p: a chunk runs as long as its slowest member, and points of like
         # ρ_p took like numbers of Newton steps (stage 1 from the starts, 192 points, summed
         # over chunks: 1001 against 1043 on the search's range, 1277 against 1375 on the GA's)
-        rows = batch_rows(E.backend.name)
-        cut = rows * round(len(pts) / (2 * rows)) if len(pts) >= PIPELINE_MIN else 0
         order = np.argsort([r for _, r in pts], kind="stable")
-        parts = [k for k in (order[:cut], order[cut:]) if len(k)]
+        parts = _parts(order, batch_rows(E.backend.name))
         stage1 = [E.submit_many(f1, [p1[j] for j in k], solver, check_hinf,
                                 start=[first[j] for j in k]) for k in parts]
         s1s, s2s, stage2 = [None] * len(pts), {}, []

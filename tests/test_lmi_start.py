@@ -89,3 +89,33 @@ def test_rows_with_a_start_are_solved_first_and_returned_in_order(engine):
         alone = S.solve(ph[j : j + 1], x0[j : j + 1])
         np.testing.assert_array_equal(mixed.x[j], alone.x[0])
         assert mixed.iterations[j] == alone.iterations[0]
+
+
+def test_parts_cover_the_order_in_whole_chunks():
+    """A batch's parts keep its order, cover it once, and fill no more chunks than it would
+    whole; below PIPELINE_MIN it is one part."""
+    from jaxsusp.synthesis import PIPELINE_MIN, _parts
+
+    for n in (1, PIPELINE_MIN - 1, PIPELINE_MIN, 40, 100, 361):
+        order = np.random.default_rng(n).permutation(n)
+        parts = _parts(order, 8)
+        np.testing.assert_array_equal(np.concatenate(parts), order)
+        assert sum(-(-len(k) // 8) for k in parts) == -(-n // 8)
+        assert len(parts) == (1 if n < PIPELINE_MIN else 3)
+
+
+def test_designs_in_parts_are_the_designs_of_one_batch(monkeypatch):
+    """design_many solves a batch in parts, each stage submitted before the last part is
+    verified: every design is the one the batch solved whole gives, bit for bit."""
+    from jaxsusp import synthesis
+
+    rng = np.random.default_rng(11)
+    eps, rho = rng.uniform(0.05, 0.95, 40), 10 ** rng.uniform(-7, -3, 40)
+    P = synthesis.DesignProblem(backend="jax")
+    parted = P.design_many(eps, rho)
+    monkeypatch.setattr(synthesis, "PIPELINE_MIN", 10**9)
+    whole = P.design_many(eps, rho)
+    assert all(a.verified for a in whole)
+    for a, b in zip(parted, whole):
+        assert (a.outcome, a.criterion, a.gamma, a.gamma_star) == (b.outcome, b.criterion, b.gamma, b.gamma_star)
+        np.testing.assert_array_equal(a.K, b.K)
