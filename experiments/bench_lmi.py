@@ -246,7 +246,9 @@ def main(argv=None) -> int:
     ap.add_argument("--box-sweep", action="store_true",
                     help="only: stage 2 at (0.3, 1e-4) by the JAX rung for boxes 1e6, 1e7, 1e8")
     args = ap.parse_args(argv)
-    repeats = args.repeats or (1 if args.quick else 3)
+    repeats = (1 if args.quick else 3) if args.repeats is None else args.repeats
+    if repeats < 1:
+        ap.error("--repeats must be at least 1")
     if args.box_sweep:
         rows = box_sweep()
         for r in rows:

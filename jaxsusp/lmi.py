@@ -327,7 +327,7 @@ class LMIEngine:
 
     def solve_many(self, form: Formulation, points: Sequence[LMIPoint], solver: str = "auto",
                    check_hinf: bool = True,
-                   start: Sequence[Solution | None] | None = None) -> list[Solution]:
+                   start: Sequence[Solution | tuple | None] | None = None) -> list[Solution]:
         """The verified-solve policy: each rung of the ladder for the points still open.
 
         A point is done at its first answer that passes :meth:`verify`.  Never raises for an

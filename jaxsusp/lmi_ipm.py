@@ -13,8 +13,8 @@ parameter assignments every member then runs the same fixed-shape iteration:
   duality-gap bound m/t (m = Σ block sizes + 2n) is below ``tol·(1 + |f₀|)``
   (``tol_logdet`` for a −log det G objective).  The box (1e7, scaled coordinates) is there
   because the min-γ set is unbounded in (Q, Y), where Newton would otherwise drift without
-  end; on a flat optimum it moves γ* by < 1e-3 from Clarabel's (measured: at most 8.7e-4 relative on 200 points).  The stage-2 log det Q̃ has
-  no maximum at all (it grows by ln 10 per decade of the box, along Q̃₀₀): there the box
+  end; on a flat optimum it moves γ* by < 1e-3 from Clarabel's (measured: at most 8.7e-4
+  relative on 200 points).  The stage-2 log det Q̃ has no maximum at all (it grows by ln 10 per decade of the box, along Q̃₀₀): there the box
   decides the answer (``experiments/bench_lmi.py --box-sweep``).
 * a solve may start from a given strictly feasible point (stage 2 from the verified stage-1
   design, stage 1 from :mod:`jaxsusp.lmi_start`'s reference points): phase 1 then ends at its
@@ -83,8 +83,9 @@ class IPMOptions:
     #: for a −log det G objective, t₀ is this.  From the stage-1 point (Q̃₀₀ near the box) the
     #: B&V t₀ was 547, and centring crept along a ray with λ = 1.738 ≈ √3 for 300 steps (f₀
     #: down 0.004 a step); from t₀ ≤ 1 it first moves to the analytic centre: optimal in 54.
-    #: The B&V t₀ capped at this was this on all of 96 points of the search's range; on the
-    #: GA's, this constant took 361 Newton steps summed over chunks against 368
+    #: The B&V t₀ capped at this (before 2026-12-24) equalled it on all 96 points of the
+    #: search's range; on the GA's, this constant took 361 Newton steps summed over chunks
+    #: against 368
     t0_max_logdet: float = 1.0
     max_iter: int = 300  #: Newton steps per phase
     box1: float = 1e4  #: phase 1's box |x_i| < box1 (any interior point will do)

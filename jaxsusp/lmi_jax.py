@@ -31,7 +31,6 @@ class JaxBackend:
         self.opts = opts
         self._cvxpy = CvxpyBackend()
         self._compiled: dict = {}  # id(problem) → (problem, BatchedSDP or the reason why not)
-        self._collected = 0.0  # when the last batch's answers were collected
 
     def attempts(self, solver: str) -> Sequence[Attempt]:
         name = "AUTO" if solver is None else str(solver).upper()
@@ -61,9 +60,9 @@ class JaxBackend:
         """:meth:`solve`, begun: the JAX rung's chunks are dispatched to the devices now, and
         the function returned waits for them (cvxpy's rungs run when it is called).
 
-        Each answer's ``seconds`` is its share of the wall time from the later of this call
-        and the previous collection to its own collection, so that batches in flight side by
-        side are not counted twice."""
+        Each answer's ``seconds`` is its share of the time this call and the wait for its
+        answers took: while batches are in flight side by side, the time the caller spends on
+        other work in between (verifying another batch) is not counted again here."""
         if attempt.solver != "JAX":
             return lambda: self._cvxpy.solve(problem, assignments, attempt, read)
         t0 = time.perf_counter()
@@ -82,12 +81,13 @@ class JaxBackend:
             if vals is not None:
                 x0[j] = S.sdp.coordinates(dict(zip(read, vals)))
         wait = S.submit(np.array(rows).reshape(len(rows), -1), x0)
-        return lambda: self._answers(S, wait(), t0, len(assignments), read)
+        t_submit = time.perf_counter() - t0
+        return lambda: self._answers(S, wait, t_submit, len(assignments), read)
 
-    def _answers(self, S, res, t0: float, n: int, read) -> list[Answer]:
-        now = time.perf_counter()
-        dt = (now - max(t0, self._collected)) / max(n, 1)  # the batch's share
-        self._collected = now
+    def _answers(self, S, wait, t_submit: float, n: int, read) -> list[Answer]:
+        t0 = time.perf_counter()
+        res = wait()
+        dt = (t_submit + time.perf_counter() - t0) / max(n, 1)  # the batch's share
         out = []
         stacked = S.sdp.values(res.x, read)  # one product per variable for the whole batch
         for j, (st, it) in enumerate(zip(res.status, res.iterations)):

@@ -72,7 +72,7 @@ def _reference(sc, lo: float, hi: float) -> tuple | None:
 
 
 def _key(sc) -> str:
-    h = hashlib.sha256(Path(__file__).read_bytes())
+    h = hashlib.sha256(programs._source_digest().encode())  # the package's source, libraries
     h.update(repr((BANDS, G0, TRACE)).encode())
     for a in (*sc.A, sc.B1, sc.B2, sc.C):
         h.update(np.ascontiguousarray(a, float).tobytes())
@@ -128,18 +128,22 @@ def bank(engine) -> tuple:
 def stage1_starts(engine, form, points: Sequence) -> list[tuple | None]:
     """Per point, a start for the stage-1 formulation ``form`` in the solver's coordinates
     (Q̃, μ, γ², Ỹ1, Ỹ2), or None (no band, or λ < :data:`LAMBDA_MIN`)."""
+    if engine.fixed_gains:  # certification: Y = K·Q, no free Ỹ to start from
+        return [None] * len(points)
     refs = bank(engine)
+    # each reference's max_i Ỹ_i Q̃⁻¹ Ỹ_iᵀ, which (23) bounds by c
+    quads = [None if r is None else max((Yi @ np.linalg.solve(r[0], Yi.T)).item()
+                                        for Yi in r[2:]) for r in refs]
     out: list[tuple | None] = []
     for pt in points:
         k = int(np.searchsorted(BANDS, float(pt.eps), side="right")) - 1
         ref = refs[k] if 0 <= k < len(refs) else None
-        if ref is None or engine.fixed_gains:
+        if ref is None:
             out.append(None)
             continue
         Q, mu, Y1, Y2 = ref
         vals = engine.assign(form, pt)
-        quad = max((Yi @ np.linalg.solve(Q, Yi.T)).item() for Yi in (Y1, Y2))
-        lam = min(1.0, 0.5 * vals[engine.par.c] / quad)
+        lam = min(1.0, 0.5 * vals[engine.par.c] / quads[k])
         if form.ellipsoid:
             lam = min(lam, 0.5 * vals[engine.par.e] / Q[4, 4])
         out.append(None if not lam >= LAMBDA_MIN else

@@ -76,14 +76,18 @@ _paths: dict = {}
 def _path(tree, leaves, statics: dict, name: str) -> Path | None:
     """Where the program for these arguments is stored (None when the cache is off).
 
-    Memoised on the arguments' structure: its repr and digest took 0.4 ms a call (the LMI
-    solver's statics hold every block's coordinates), 26 calls in a batch of 100 designs."""
+    Memoised on the arguments' structure and the process's precision, backend and device
+    count: its repr and digest took 0.4 ms a call (the LMI solver's statics hold every block's
+    coordinates), 26 calls in a batch of 100 designs.  The memo compares statics by ``==``
+    (with their top-level types), the digest by ``repr``: nested values that are equal but
+    print apart (1 and 1.0) share a path."""
     where = cache_dir()
     if where is None:
         return None
     try:
         memo = (where, name, tree, tuple((k, type(v), v) for k, v in sorted(statics.items())),
-                tuple(_leaf_key(v) for v in leaves))
+                tuple(_leaf_key(v) for v in leaves), bool(jax.config.jax_enable_x64),
+                jax.default_backend(), jax.device_count())
         hash(memo)
     except TypeError:  # an unhashable static: no memo
         memo = None

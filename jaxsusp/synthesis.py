@@ -224,9 +224,11 @@ class DesignProblem:
                     ellipsoid_in_region: bool = False) -> list[DesignResult]:
         """:meth:`design` at every (eps[j], rho[j]) (two sequences of equal length), batched.
 
-        Stage 1 for all points in one :meth:`~jaxsusp.lmi.LMIEngine.solve_many`, stage 2 for
-        those verified in another, with the same fallbacks as one design (a failed stage 2
-        keeps the verified stage-1 point).  ``delta`` is one budget for all, or one per point
+        Stage 1 for all points, then stage 2 for those verified, each through
+        :meth:`~jaxsusp.lmi.LMIEngine.submit_many` in parts of the batch taken in the order of
+        ρ_p (a part's stage 2 is submitted as soon as its stage 1 is verified), with the same
+        fallbacks as one design (a failed stage 2 keeps the verified stage-1 point); each
+        design is the one it would be alone.  ``delta`` is one budget for all, or one per point
         (a GA's third coordinate).  A bad (ε, ρ_p, δ) raises :class:`InputError` before
         anything is solved; ``solve_time`` is each design's share of the batch.
         """
@@ -248,8 +250,8 @@ class DesignProblem:
         f1, p1 = E.problem("min_gamma", ellipsoid=ell), [LMIPoint(e, r) for e, r in pts]
         f2 = self._stage2(criterion, ell) if criterion != "min_gamma" else None
         # the barrier method can skip phase 1 from a reference point (cvxpy would ignore it)
-        first = (lmi_start.stage1_starts(E, f1, p1) if E.backend.name == "jax"
-                 else [None] * len(p1))
+        jax_first = E.backend.name == "jax" and E.backend.attempts(solver)[0].solver == "JAX"
+        first = lmi_start.stage1_starts(E, f1, p1) if jax_first else [None] * len(p1)
         # In parts, each stage submitted before the last one's answers are verified, so that
         # a batched backend solves one part while another is checked (the answers are each
         # point's own either way); cut at multiples of the backend's batch rows, so that the

@@ -361,7 +361,7 @@ def _verify_many(A_list, B1, B2, C, ulim, Q, K, Y, mu, gamma, eps, rho, check_hi
     ok = np.array([finite[j] and not reasons[j] for j in range(N)], bool)
     if ok.any():
         loops = _frozen_stack(A_list, B2, Ks[ok], eps[ok])
-        lam, vec = np.linalg.eig(loops) if check_hinf else (np.linalg.eigvals(loops), None)
+        lam, vec = np.linalg.eig(loops)  # with or without the sweep: the same eigenvalues
         max_re[ok] = lam.real.max(axis=(1, 2))
         stable = ok.copy()
         stable[ok] = max_re[ok] < 0

@@ -209,8 +209,8 @@ def test_a_poisoned_member_leaves_the_others_alone(stage1):
 
 
 def test_chunks_run_on_every_device_with_the_answers_of_one(stage1, monkeypatch):
-    """A batch of two chunks puts them on two host devices (when there are two) and gets on
-    the second the same answers as the first chunk's program gets on the first."""
+    """A batch of two chunks puts them on two host devices when there are two (on one, both
+    go there), and the chunk solved again among others gets the answers it got alone."""
     import jax
     from jaxsusp import lmi_ipm
 

@@ -63,9 +63,9 @@ def test_stage1_from_a_start_gives_the_same_answers_in_fewer_newton_steps(engine
     pts = [LMIPoint(e, r) for e, r in POINTS[:8]]
     S = E.backend.batched(form.problem)
     ph = np.array([S.sdp.phat(E.assign(form, pt)) for pt in pts])
-    x0 = np.array([np.full(S.sdp.n, np.nan) if s is None else
-                   S.sdp.coordinates(dict(zip([E.Q, E.mu, E.g, *E.Y], s)))
-                   for s in lmi_start.stage1_starts(E, form, pts)])
+    starts = lmi_start.stage1_starts(E, form, pts)
+    assert all(s is not None for s in starts)  # these eight are all inside their bands
+    x0 = np.array([S.sdp.coordinates(dict(zip([E.Q, E.mu, E.g, *E.Y], s))) for s in starts])
     plain, started = S.solve(ph), S.solve(ph, x0)
     assert np.all(plain.status == 1) and np.all(started.status == 1)
     np.testing.assert_allclose(started.f0, plain.f0, rtol=1e-6)
@@ -81,8 +81,9 @@ def test_rows_with_a_start_are_solved_first_and_returned_in_order(engine):
     pts = [LMIPoint(e, r) for e, r in POINTS[:8]]
     S = E.backend.batched(form.problem)
     ph = np.array([S.sdp.phat(E.assign(form, pt)) for pt in pts])
-    x0 = np.array([S.sdp.coordinates(dict(zip([E.Q, E.mu, E.g, *E.Y], s)))
-                   for s in lmi_start.stage1_starts(E, form, pts)])
+    starts = lmi_start.stage1_starts(E, form, pts)
+    assert all(s is not None for s in starts)
+    x0 = np.array([S.sdp.coordinates(dict(zip([E.Q, E.mu, E.g, *E.Y], s))) for s in starts])
     x0[::2] = np.nan  # every other row without: the order must be undone
     mixed = S.solve(ph, x0)
     for j in range(len(pts)):
@@ -105,8 +106,9 @@ def test_parts_cover_the_order_in_whole_chunks():
 
 
 def test_designs_in_parts_are_the_designs_of_one_batch(monkeypatch):
-    """design_many solves a batch in parts, each stage submitted before the last part is
-    verified: every design is the one the batch solved whole gives, bit for bit."""
+    """design_many solves a batch in parts taken in the order of ρ_p, each stage submitted
+    before the last part is verified: every design is the one the batch solved whole gives,
+    bit for bit, at its own (ε, ρ_p), and the one ``design`` gives for that point alone."""
     from jaxsusp import synthesis
 
     rng = np.random.default_rng(11)
@@ -116,6 +118,11 @@ def test_designs_in_parts_are_the_designs_of_one_batch(monkeypatch):
     monkeypatch.setattr(synthesis, "PIPELINE_MIN", 10**9)
     whole = P.design_many(eps, rho)
     assert all(a.verified for a in whole)
-    for a, b in zip(parted, whole):
+    for j, (a, b) in enumerate(zip(parted, whole)):
+        assert (a.eps, a.rho) == (b.eps, b.rho) == (eps[j], rho[j])
         assert (a.outcome, a.criterion, a.gamma, a.gamma_star) == (b.outcome, b.criterion, b.gamma, b.gamma_star)
         np.testing.assert_array_equal(a.K, b.K)
+    for j in (0, 17, 39):  # alone: one chunk, no parts, no order
+        alone = P.design(eps[j], rho[j])
+        assert (alone.gamma, alone.gamma_star) == (parted[j].gamma, parted[j].gamma_star)
+        np.testing.assert_array_equal(alone.K, parted[j].K)

@@ -21,6 +21,7 @@ def _poly(x, y, power):
 def store(tmp_path, monkeypatch):
     monkeypatch.setenv(programs.ENV, str(tmp_path))
     monkeypatch.setattr(programs, "_memo", {})
+    monkeypatch.setattr(programs, "_paths", {})
     return tmp_path
 
 
@@ -176,3 +177,17 @@ def test_prepare_batch_names_an_unknown_method(plant, road):
 
     with pytest.raises(InputError, match="methods must be among rk4, ros2"):
         prepare_batch(plant, road, 0.3, methods=("rk4", "euler"))
+
+
+def test_the_same_arguments_at_another_precision_are_another_program(store):
+    """The path memo keys on the process's precision as the digest does: numpy float64
+    arguments with x64 off, then on, run (and store) two programs, each giving its own
+    precision's result (found in review: the memo once handed the float32 program back)."""
+    x, y = np.linspace(0.0, 1.0, 5), np.float64(1.0 / 3.0)
+    with jax.enable_x64(False):
+        low = programs.call(_poly, dict(x=x, y=y), dict(power=3), "poly")
+    with jax.enable_x64(True):
+        high = programs.call(_poly, dict(x=x, y=y), dict(power=3), "poly")
+    assert np.asarray(low[0]).dtype == np.float32 and np.asarray(high[0]).dtype == np.float64
+    assert float(high[0]) == pytest.approx(float(np.sum(x**3) + y), rel=1e-15)
+    assert len(list(store.glob("poly-*.jaxexport"))) == 2
