@@ -55,9 +55,9 @@ def test_starts_are_strictly_inside_every_stage1_constraint(engine, ellipsoid):
         assert min(eigs) > 0, (pt, eigs)
 
 
-def test_stage1_from_a_start_gives_the_same_answers_in_fewer_newton_steps(engine):
-    """The backend's stage 1 with and without the starts: every member optimal, γ*² within
-    1e-6 relative of the other, and fewer Newton steps in all with them."""
+@pytest.fixture(scope="module")
+def stage1(engine):
+    """Stage 1's batched formulation, p̂ and the starts (solver coordinates) of POINTS[:8]."""
     E = engine
     form = E.problem("min_gamma")
     pts = [LMIPoint(e, r) for e, r in POINTS[:8]]
@@ -66,6 +66,13 @@ def test_stage1_from_a_start_gives_the_same_answers_in_fewer_newton_steps(engine
     starts = lmi_start.stage1_starts(E, form, pts)
     assert all(s is not None for s in starts)  # these eight are all inside their bands
     x0 = np.array([S.sdp.coordinates(dict(zip([E.Q, E.mu, E.g, *E.Y], s))) for s in starts])
+    return S, ph, x0
+
+
+def test_stage1_from_a_start_gives_the_same_answers_in_fewer_newton_steps(stage1):
+    """The backend's stage 1 with and without the starts: every member optimal, γ*² within
+    1e-6 relative of the other, and fewer Newton steps in all with them."""
+    S, ph, x0 = stage1
     plain, started = S.solve(ph), S.solve(ph, x0)
     assert np.all(plain.status == 1) and np.all(started.status == 1)
     np.testing.assert_allclose(started.f0, plain.f0, rtol=1e-6)
@@ -73,20 +80,14 @@ def test_stage1_from_a_start_gives_the_same_answers_in_fewer_newton_steps(engine
         started.iterations, plain.iterations)
 
 
-def test_rows_with_a_start_are_solved_first_and_returned_in_order(engine):
+def test_rows_with_a_start_are_solved_first_and_returned_in_order(stage1):
     """Reordering the rows (those with a start first) changes no member's answer: each row
     of a mixed batch equals that row solved in a batch of its own, bit for bit."""
-    E = engine
-    form = E.problem("min_gamma")
-    pts = [LMIPoint(e, r) for e, r in POINTS[:8]]
-    S = E.backend.batched(form.problem)
-    ph = np.array([S.sdp.phat(E.assign(form, pt)) for pt in pts])
-    starts = lmi_start.stage1_starts(E, form, pts)
-    assert all(s is not None for s in starts)
-    x0 = np.array([S.sdp.coordinates(dict(zip([E.Q, E.mu, E.g, *E.Y], s))) for s in starts])
+    S, ph, x0 = stage1
+    x0 = x0.copy()
     x0[::2] = np.nan  # every other row without: the order must be undone
     mixed = S.solve(ph, x0)
-    for j in range(len(pts)):
+    for j in range(len(ph)):
         alone = S.solve(ph[j : j + 1], x0[j : j + 1])
         np.testing.assert_array_equal(mixed.x[j], alone.x[0])
         assert mixed.iterations[j] == alone.iterations[0]
