@@ -13,9 +13,10 @@ parameter assignments every member then runs the same fixed-shape iteration:
   duality-gap bound m/t (m = Σ block sizes + 2n) is below ``tol·(1 + |f₀|)``
   (``tol_logdet`` for a −log det G objective).  The box (1e7, scaled coordinates) is there
   because the min-γ set is unbounded in (Q, Y), where Newton would otherwise drift without
-  end; on a flat optimum it moves γ* by < 1e-3 from Clarabel's (measured: at most 8.7e-4
-  relative on 200 points).  The stage-2 log det Q̃ has no maximum at all (it grows by ln 10 per decade of the box, along Q̃₀₀): there the box
-  decides the answer (``experiments/bench_lmi.py --box-sweep``).
+  end; on a flat optimum it puts γ* below Clarabel's (measured: at most 8.7e-4 relative on
+  200 points, 1.3e-3 at (0.04, 1e-6)).  The stage-2 log det Q̃ has no maximum at all (it
+  grows by ln 10 per decade of the box, along Q̃₀₀): there the box decides the answer
+  (``experiments/bench_lmi.py --box-sweep``).
 * a solve may start from a given strictly feasible point (stage 2 from the verified stage-1
   design, stage 1 from :mod:`jaxsusp.lmi_start`'s reference points): phase 1 then ends at its
   first step.

@@ -79,19 +79,12 @@ def _key(sc) -> str:
     return h.hexdigest()[:32]
 
 
-_memo: dict = {}
-
-
-def _bank_for(key: str, sc) -> tuple:
-    """The references of every band (None where there is none), from the program cache's
-    folder when stored there (``starts-KEY.npz``), else solved and stored."""
-    if key in _memo:
-        return _memo[key]
-    _memo[key] = got = _stored_or_solved(key, sc)
-    return got
+_memo: dict = {}  # key → the bank, once per process
 
 
 def _stored_or_solved(key: str, sc) -> tuple:
+    """The references of every band (None where there is none), from the program cache's
+    folder when stored there (``starts-KEY.npz``), else solved and stored."""
     folder = programs.cache_dir()
     path = None if folder is None else Path(folder) / f"starts-{key}.npz"
     if path is not None and path.is_file():
@@ -122,7 +115,10 @@ def _stored_or_solved(key: str, sc) -> tuple:
 def bank(engine) -> tuple:
     """The engine's reference points, one per band of :data:`BANDS` (None: none found)."""
     sc = engine.sc
-    return _bank_for(_key(sc), sc)
+    key = _key(sc)
+    if key not in _memo:
+        _memo[key] = _stored_or_solved(key, sc)
+    return _memo[key]
 
 
 def stage1_starts(engine, form, points: Sequence) -> list[tuple | None]:

@@ -250,8 +250,8 @@ class DesignProblem:
         f1, p1 = E.problem("min_gamma", ellipsoid=ell), [LMIPoint(e, r) for e, r in pts]
         f2 = self._stage2(criterion, ell) if criterion != "min_gamma" else None
         # the barrier method can skip phase 1 from a reference point (cvxpy would ignore it)
-        jax_first = E.backend.name == "jax" and E.backend.attempts(solver)[0].solver == "JAX"
-        first = lmi_start.stage1_starts(E, f1, p1) if jax_first else [None] * len(p1)
+        first = (lmi_start.stage1_starts(E, f1, p1) if E.backend.attempts(solver)[0].solver
+                 == "JAX" else [None] * len(p1))
         # In parts, each stage submitted before the last one's answers are verified, so that
         # a batched backend solves one part while another is checked (the answers are each
         # point's own either way); cut at multiples of the backend's batch rows, so that the

@@ -69,13 +69,29 @@ def stage1(engine):
     return S, ph, x0
 
 
-def test_stage1_from_a_start_gives_the_same_answers_in_fewer_newton_steps(stage1):
+def test_stage1_from_a_start_gives_the_same_answers_in_fewer_newton_steps(engine, stage1):
     """The backend's stage 1 with and without the starts: every member optimal, γ*² within
-    1e-6 relative of the other, and fewer Newton steps in all with them."""
+    1e-6 relative of the other, every answer verified by the engine's independent check, γ* no
+    more than 1e-3 above Clarabel's (cvxpy, the same formulation, where Clarabel's answer
+    verifies), and fewer Newton steps in all with them."""
     S, ph, x0 = stage1
     plain, started = S.solve(ph), S.solve(ph, x0)
     assert np.all(plain.status == 1) and np.all(started.status == 1)
     np.testing.assert_allclose(started.f0, plain.f0, rtol=1e-6)
+    # the engine's way (starts, then the independent check of every answer) verifies all
+    E, pts = engine, [LMIPoint(e, r) for e, r in POINTS[:8]]
+    form = E.problem("min_gamma")
+    sols = E.solve_many(form, pts, solver="jax", start=lmi_start.stage1_starts(E, form, pts))
+    assert all(s.verified for s in sols)
+    np.testing.assert_allclose([s.gamma_solver for s in sols], np.sqrt(started.f0), rtol=1e-12)
+    # against Clarabel where its answer verifies: never above by more than 1e-3, and below by
+    # at most 2e-3 (the box lets the barrier go further on a flat optimum: 1.3e-3 at (0.04, 1e-6))
+    C = LMIEngine()
+    clarabel = [C.solve(C.problem(), p) for p in pts]
+    ok = [j for j, s in enumerate(clarabel) if s.verified]  # Clarabel misses (0.02, 1e-8)
+    assert len(ok) >= 7
+    ratio = np.sqrt(started.f0[ok]) / np.array([clarabel[j].gamma_solver for j in ok])
+    assert np.all(ratio <= 1 + 1e-3) and np.all(ratio >= 1 - 2e-3), ratio
     assert started.iterations.sum() < 0.85 * plain.iterations.sum(), (
         started.iterations, plain.iterations)
 
