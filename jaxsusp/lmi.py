@@ -107,6 +107,9 @@ class Solution:
     verification: Verification | None = None
     notes: tuple[str, ...] = ()
     solve_time: float = 0.0  #: backend plus verification [s]
+    #: the backend's centred points on the way to Q (scaled solver coordinates, the most
+    #: central first, each (f₀, (Q̃, μ, g, Ỹ...))): starts for a later stage, never checked
+    path: tuple = field(default=(), repr=False, compare=False)
 
     @property
     def verified(self) -> bool:
@@ -379,7 +382,7 @@ class LMIEngine:
             for (i, ans), c, v in zip(solved, cands, checks):
                 s = st[i]
                 rec = dict(c, solver=att.solver, solver_status=ans.solver_status,
-                           verification=v)
+                           verification=v, path=ans.path)
                 if v.ok:
                     s["done"] = rec
                 else:

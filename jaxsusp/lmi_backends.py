@@ -49,6 +49,9 @@ class Answer:
     solver_status: str  #: the backend's own word: for the notes, never for a decision
     values: tuple | None = None  #: values of the variables asked for, in that order
     seconds: float = 0.0
+    #: an interior-point backend's centred points on the way to ``values`` (each a tuple like
+    #: it, with f₀ first: (f₀, values)), the most central first; empty for the others
+    path: tuple = ()
 
 
 class Backend(Protocol):

@@ -17,9 +17,10 @@ parameter assignments every member then runs the same fixed-shape iteration:
   200 points, 1.3e-3 at (0.04, 1e-6)).  The stage-2 log det Q̃ has no maximum at all (it
   grows by ln 10 per decade of the box, along Q̃₀₀): there the box decides the answer
   (``experiments/bench_lmi.py --box-sweep``).
-* a solve may start from a given strictly feasible point (stage 2 from the verified stage-1
-  design, stage 1 from :mod:`jaxsusp.lmi_start`'s reference points): phase 1 then ends at its
-  first step.
+* a solve may start from a given strictly feasible point (stage 2 from a centred point of
+  stage 1's path, stage 1 from :mod:`jaxsusp.lmi_start`'s reference points): phase 1 then
+  ends at its first step.  Every solve returns its path, the centred points of phase 2 at
+  each t (:data:`PATH_POINTS`), besides its answer.
 
 Newton steps by Cholesky: with F_k = L Lᵀ and W_ki = L⁻¹ F_ki L⁻ᵀ the gradient is −tr W_ki
 and the Hessian Σ_k ⟨W_ki, W_kj⟩, each block over only the coordinates it depends on
@@ -35,7 +36,7 @@ point of the posed LMIs; the engine verifies it independently and falls back to 
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from functools import partial
 from typing import Callable
 
@@ -49,6 +50,9 @@ from .lmi_terms import (ALPHAS, blocks_at, chol, gershgorin, is_pd, logdet_terms
                         phi_change, restricted, split_blocks)
 
 RUNNING, OPTIMAL, INFEASIBLE, FAILED = 0, 1, 2, 3
+#: centred points of phase 2 a solve returns besides its answer (from the first t on; stage 1
+#: raises t about 7 times).  Stage 2 starts from one of stage 1's (``synthesis``)
+PATH_POINTS = 8
 
 
 @dataclass(frozen=True)
@@ -62,8 +66,11 @@ class IPMOptions:
     #: 1e-6, 20: 72/85 | 40/47 | 68/84; 1e-5, 20: 72/85 | 40/43 | 64/80; 1e-6, 10: 74/81 |
     #: 44/48 | 66/71; 1e-5, 10: 71/78 | 37/40 | 63/68; 1e-6, 40: 80/98 | 48/69 | 72/79; and at
     #: 1e-8, mu 100: 91/105 stage 1.  A batch runs as long as its slowest member (vmap), so the
-    #: maximum is what costs
-    tol: float = 1e-5
+    #: maximum is what costs.  1e-4 since stage 2 starts from stage 1's path, not from its
+    #: answer (below, ``tol_logdet``, a looser stage 1 had made stage 2 slower): stage 1 on 96
+    #: points of the search's range, Newton steps summed over chunks, 510 at 1e-5, 474 at 1e-4,
+    #: γ* up by at most 3.0e-6 relative (towards Clarabel's), stage 2 the same 215
+    tol: float = 1e-4
     #: the same for a −log det G objective (stage 2's logdet criteria), whose optimum the box
     #: decides anyway; None: ``tol``.  Stage 2 (logdet) on 96 points of the search's range,
     #: Newton steps summed over chunks: 392 at 1e-5, 356 at 1e-4, 332 at 3e-4, 320 at 1e-3
@@ -185,7 +192,7 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
     tol = opts.tol if G is None or opts.tol_logdet is None else opts.tol_logdet
 
     def body(state):
-        z, t, it, itp, _, two, fresh = state
+        z, t, it, itp, _, two, fresh, path, path_f0 = state
         R = jnp.where(two, R2, R1)
         fpart, (bg, bH, ok, Ws) = parts(z, two, R)
         fv, fg, fH = fpart[:3]
@@ -217,7 +224,13 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
                       OPTIMAL, RUNNING),
             jnp.where(z[-1] < 0.0, OPTIMAL,
                       jnp.where(centred & (z[-1] - 2.0 * gap > 0.0), INFEASIBLE, RUNNING)))
-        t = jnp.where(centred & (new == RUNNING), t * opts.mu, t)
+        raise_t = centred & (new == RUNNING)
+        # the centred points of phase 2, from the first t on (PATH_POINTS of them at most)
+        k = jnp.sum(jnp.isfinite(path_f0))
+        keep = raise_t & two & (k < PATH_POINTS)
+        path = jnp.where(keep, path.at[jnp.minimum(k, PATH_POINTS - 1)].set(z[:-1]), path)
+        path_f0 = jnp.where(keep, path_f0.at[jnp.minimum(k, PATH_POINTS - 1)].set(fv), path_f0)
+        t = jnp.where(raise_t, t * opts.mu, t)
         gr = t * fg + bg
         d = step(t)
         lam = jnp.sqrt(jnp.maximum(-gr @ d, 0.0))
@@ -237,7 +250,7 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
         z = jnp.where(switch, z * on_x, z)
         new = jnp.where(switch, RUNNING, new)
         itp = jnp.where(switch, 0, itp + 1)
-        return z, t, it + 1, itp, new.astype(jnp.int32), two | switch, switch
+        return (z, t, it + 1, itp, new.astype(jnp.int32), two | switch, switch, path, path_f0)
 
     def cond(state):
         return (state[4] == RUNNING) & (state[3] < opts.max_iter)
@@ -245,11 +258,12 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
     ok0 = jnp.all(jnp.isfinite(z0))
     z0 = jnp.where(ok0, z0, 0.0)
     state = (z0, jnp.float64(1.0), jnp.int32(0), jnp.int32(0),
-             jnp.where(ok0, RUNNING, FAILED).astype(jnp.int32), jnp.array(False), jnp.array(True))
-    z, _, it, _, status, _, _ = jax.lax.while_loop(cond, body, state)
+             jnp.where(ok0, RUNNING, FAILED).astype(jnp.int32), jnp.array(False), jnp.array(True),
+             jnp.full((PATH_POINTS, n1 - 1), jnp.nan), jnp.full(PATH_POINTS, jnp.nan))
+    z, _, it, _, status, _, _, path, path_f0 = jax.lax.while_loop(cond, body, state)
     status = jnp.where(status == RUNNING, FAILED, status)  # OPTIMAL only ever in phase 2
     f0 = parts(z, jnp.array(True), R2)[0][0]
-    return z[:-1], status, it, f0
+    return z[:-1], status, it, f0, path, path_f0
 
 
 def _solve(tensors, groups, c, G, phat, start, m: int, opts: IPMOptions):
@@ -277,14 +291,19 @@ def _solve(tensors, groups, c, G, phat, start, m: int, opts: IPMOptions):
     use = (jnp.all(jnp.isfinite(start)) & jnp.all(jnp.abs(xs) < box2)
            & jnp.all(jnp.array([jnp.all(is_pd(chol(M))) for M in blocks_at(Fs, groups, xs)])))
     z0 = jnp.where(use, jnp.append(xs, -1e-300), jnp.append(jnp.zeros(n), s0))
-    x, status, it, f0 = _barrier(Fa, groups_a, None if G is not None else cm,
-                                 None if G is None else (Gm, G[1]), m + 2 * n, z0, opts,
-                                 jnp.where(use, box2, opts.box1), box2)
-    return x, jnp.where(finite, status, FAILED), it, f0
+    x, status, it, f0, path, path_f0 = _barrier(Fa, groups_a, None if G is not None else cm,
+                                                None if G is None else (Gm, G[1]), m + 2 * n,
+                                                z0, opts, jnp.where(use, box2, opts.box1), box2)
+    return x, jnp.where(finite, status, FAILED), it, f0, path, path_f0
 
 
 # ---------------------------------------------------------------------------------------------
 # Batches
+
+
+def _fields_of(r) -> tuple:
+    """A dataclass's fields in order, not copied (``dataclasses.astuple`` deep-copies)."""
+    return tuple(getattr(r, f.name) for f in fields(r))
 
 
 @partial(jax.jit, static_argnames=("groups", "group_G", "m", "opts"))
@@ -325,12 +344,20 @@ _TURN = itertools.count()
 
 @dataclass(frozen=True)
 class Result:
-    """A batch's raw outcome: x (B, n), status (B,) codes, Newton steps (B,), f₀ (B,)."""
+    """A batch's raw outcome: x (B, n), status (B,) codes, Newton steps (B,), f₀ (B,), and
+    the centred points of phase 2 on the way (``path`` (B, PATH_POINTS, n), ``path_f0`` (B,
+    PATH_POINTS), from the first t on; NaN where a member has fewer)."""
 
     x: np.ndarray
     status: np.ndarray
     iterations: np.ndarray
     f0: np.ndarray
+    path: np.ndarray
+    path_f0: np.ndarray
+
+    def rows(self, index) -> "Result":
+        """The members ``index`` (an index array or a slice)."""
+        return Result(*(a[index] for a in _fields_of(self)))
 
 
 class BatchedSDP:
@@ -376,8 +403,7 @@ class BatchedSDP:
         wait = self._submit_rows(phat[order], start[order])
 
         def result() -> Result:
-            res = wait()
-            return Result(res.x[back], res.status[back], res.iterations[back], res.f0[back])
+            return wait().rows(back)
         return result
 
     def _submit_rows(self, phat: np.ndarray, start: np.ndarray) -> Callable[[], Result]:
@@ -391,9 +417,9 @@ class BatchedSDP:
         parts = [self._collect(*p) for p in pending]
         if not parts:
             n = self.sdp.n
-            return Result(np.zeros((0, n)), np.zeros(0, int), np.zeros(0, int), np.zeros(0))
-        return Result(*(np.concatenate(a) for a in zip(*((r.x, r.status, r.iterations, r.f0)
-                                                          for r in parts))))
+            return Result(np.zeros((0, n)), np.zeros(0, int), np.zeros(0, int), np.zeros(0),
+                          np.zeros((0, PATH_POINTS, n)), np.zeros((0, PATH_POINTS)))
+        return Result(*(np.concatenate(a) for a in zip(*(_fields_of(r) for r in parts))))
 
     def _dispatch(self, phat: np.ndarray, start: np.ndarray, device):
         """One chunk's solve started on ``device`` (padded to CHUNK rows); returns (rows, outputs)."""
@@ -409,5 +435,5 @@ class BatchedSDP:
         return B, out
 
     def _collect(self, B: int, out) -> Result:
-        x, st, it, f0 = (np.asarray(a)[:B] for a in out)
-        return Result(x, st, it, self.sdp.sign * f0)
+        x, st, it, f0, path, path_f0 = (np.asarray(a)[:B] for a in out)
+        return Result(x, st, it, self.sdp.sign * f0, path, self.sdp.sign * path_f0)

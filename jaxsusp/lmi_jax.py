@@ -90,10 +90,14 @@ class JaxBackend:
         dt = (t_submit + time.perf_counter() - t0) / max(n, 1)  # the batch's share
         out = []
         stacked = S.sdp.values(res.x, read)  # one product per variable for the whole batch
+        on_path = S.sdp.values(res.path, read)
         for j, (st, it) in enumerate(zip(res.status, res.iterations)):
             word = f"{_WORDS.get(int(st), 'failed')} ({int(it)} Newton steps)"
             if st == OPTIMAL:
-                out.append(Answer(TryOutcome.SOLVED, word, tuple(v[j] for v in stacked), dt))
+                path = tuple((float(f), tuple(v[j, k] for v in on_path))
+                             for k, f in enumerate(res.path_f0[j]) if np.isfinite(f))
+                out.append(Answer(TryOutcome.SOLVED, word, tuple(v[j] for v in stacked), dt,
+                                  path))
             else:
                 out.append(Answer(TryOutcome.INFEASIBLE if st == INFEASIBLE else
                                   TryOutcome.FAILED, word, seconds=dt))

@@ -271,9 +271,10 @@ class DesignProblem:
             # The cap is built on the solver's γ*, not the reported one: the margin is a report.
             todo = [j for j, s in zip(k, s1s_k) if s.verified] if f2 is not None else []
             if todo:
+                caps = {j: (1.0 + deltas[j]) * s1s[j].gamma_solver for j in todo}
                 stage2.append((todo, E.submit_many(
-                    f2, [LMIPoint(*pts[j], gamma_cap=(1.0 + deltas[j]) * s1s[j].gamma_solver)
-                         for j in todo], solver, check_hinf, start=[s1s[j] for j in todo])))
+                    f2, [LMIPoint(*pts[j], gamma_cap=caps[j]) for j in todo], solver,
+                    check_hinf, start=[_stage2_start(s1s[j], caps[j]) for j in todo])))
         for todo, wait in stage2:
             s2s.update(zip(todo, wait()))
         return [self._result(pts[j][0], pts[j][1], s1s[j], s2s.get(j), criterion,
@@ -350,6 +351,21 @@ def design(eps: float, rho: float, criterion: str = DEFAULT_CRITERION,
     """Two-stage fuzzy H∞ design at (ε, ρ_p); the compiled problem is cached per plant/scaling."""
     return design_many([eps], [rho], criterion, delta, p, scaling, solver,
                        ellipsoid_in_region, backend)[0]
+
+
+#: Stage 2 starts from the most central point of stage 1's path whose γ is below
+#: γ* + STAGE2_START_SHARE·(cap − γ*) (the verified stage-1 point where none is)
+STAGE2_START_SHARE = 0.5
+
+
+def _stage2_start(s1: Solution, cap: float):
+    """Where stage 2 may begin: a centred point of stage 1's path, well inside γ ≤ cap, or
+    the stage-1 solution itself."""
+    limit = (s1.gamma_solver + STAGE2_START_SHARE * (cap - s1.gamma_solver)) ** 2
+    for f0, values in s1.path:
+        if f0 < limit:
+            return values
+    return s1
 
 
 def design_many(eps, rho, criterion: str = DEFAULT_CRITERION, delta=DEFAULT_DELTA,

@@ -71,13 +71,14 @@ def stage1(engine):
 
 def test_stage1_from_a_start_gives_the_same_answers_in_fewer_newton_steps(engine, stage1):
     """The backend's stage 1 with and without the starts: every member optimal, γ*² within
-    1e-6 relative of the other, every answer verified by the engine's independent check, γ* no
+    the stopping gap of the other, every answer verified by the engine's independent check, γ* no
     more than 1e-3 above Clarabel's (cvxpy, the same formulation, where Clarabel's answer
     verifies), and fewer Newton steps in all with them."""
     S, ph, x0 = stage1
     plain, started = S.solve(ph), S.solve(ph, x0)
     assert np.all(plain.status == 1) and np.all(started.status == 1)
-    np.testing.assert_allclose(started.f0, plain.f0, rtol=1e-6)
+    # both stop within m/t ≤ tol·(1 + f₀) above the optimum, so they differ by less
+    np.testing.assert_allclose(started.f0, plain.f0, rtol=1.01 * S.opts.tol)
     # the engine's way (starts, then the independent check of every answer) verifies all
     E, pts = engine, [LMIPoint(e, r) for e, r in POINTS[:8]]
     form = E.problem("min_gamma")
@@ -143,3 +144,56 @@ def test_designs_in_parts_are_the_designs_of_one_batch(monkeypatch):
         alone = P.design(eps[j], rho[j])
         assert (alone.gamma, alone.gamma_star) == (parted[j].gamma, parted[j].gamma_star)
         np.testing.assert_array_equal(alone.K, parted[j].K)
+
+
+def test_the_path_is_centred_points_strictly_inside_every_stage1_constraint(engine, stage1):
+    """Each solve's path (the centred points of phase 2, most central first) is strictly
+    inside every stage-1 constraint by cvxpy's own evaluation, its γ² falls along it and stays
+    above the answer's, and the engine hands it on with the verified solution."""
+    S, ph, x0 = stage1
+    E, pts = engine, [LMIPoint(e, r) for e, r in POINTS[:8]]
+    form = E.problem("min_gamma")
+    sols = E.solve_many(form, pts, solver="jax", start=lmi_start.stage1_starts(E, form, pts))
+    for pt, s in zip(pts, sols):
+        assert s.verified and len(s.path) >= 3, (pt, len(s.path))
+        f0 = np.array([f for f, _ in s.path])
+        assert np.all(np.diff(f0) < 0) and f0[-1] > s.gamma_solver**2, (pt, f0)
+        for f, values in s.path:
+            assert float(values[2]) == pytest.approx(f, rel=1e-12)  # f₀ is γ² there
+            eigs = _min_eigs(E, form, pt, values)
+            assert min(eigs) > 0, (pt, f, eigs)
+
+
+def test_stage2_from_the_path_gives_the_same_designs_in_fewer_newton_steps(monkeypatch):
+    """design_many's stage 2 from a centred point of stage 1's path, against stage 2 from the
+    verified stage-1 point (as before the path): the same verified designs (γ* bit for bit,
+    log det Q within the stopping gap, K within 1e-3 of its largest entry), in fewer Newton
+    steps summed over the batch."""
+    from jaxsusp import lmi_ipm, synthesis
+
+    rng = np.random.default_rng(5)
+    eps, rho = rng.uniform(0.05, 0.95, 24), 10 ** rng.uniform(-7, -3, 24)
+    steps: list = []
+    collect = lmi_ipm.BatchedSDP._collect
+
+    def counted(self, B, out):
+        r = collect(self, B, out)
+        if self.sdp.G is not None:  # stage 2 (a −log det objective)
+            steps.append(int(r.iterations.sum()))
+        return r
+
+    monkeypatch.setattr(lmi_ipm.BatchedSDP, "_collect", counted)
+    P = synthesis.DesignProblem(backend="jax")
+    on_path = P.design_many(eps, rho)
+    n_path, steps[:] = sum(steps), []
+    monkeypatch.setattr(synthesis, "_stage2_start", lambda s1, cap: s1)
+    from_answer = P.design_many(eps, rho)
+    n_answer = sum(steps)
+    assert all(a.verified and a.criterion == "logdet" for a in on_path + from_answer)
+    for a, b in zip(on_path, from_answer):
+        assert a.gamma_star == b.gamma_star
+        tol = P.engine.backend.opts.tol_logdet
+        ld_a, ld_b = np.linalg.slogdet(a.Q)[1], np.linalg.slogdet(b.Q)[1]
+        assert abs(ld_a - ld_b) <= tol * (1 + abs(ld_b)), (a.eps, a.rho, ld_a, ld_b)
+        assert np.max(np.abs(a.K - b.K)) <= 1e-3 * np.max(np.abs(b.K)), (a.eps, a.rho)
+    assert n_path < 0.8 * n_answer, (n_path, n_answer)
