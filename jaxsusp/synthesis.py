@@ -228,7 +228,9 @@ class DesignProblem:
         :meth:`~jaxsusp.lmi.LMIEngine.submit_many` in parts of the batch taken in the order of
         ρ_p (a part's stage 2 is submitted as soon as its stage 1 is verified), with the same
         fallbacks as one design (a failed stage 2 keeps the verified stage-1 point); each
-        design is the one it would be alone.  ``delta`` is one budget for all, or one per point
+        design is the one it would be alone.  Where a stage 2 follows, stage 1's answers are
+        checked without the frequency sweep (``check_hinf``): only γ* is taken from them, and
+        a stage-1 point kept as the design is solved again with the whole check.  ``delta`` is one budget for all, or one per point
         (a GA's third coordinate).  A bad (ε, ρ_p, δ) raises :class:`InputError` before
         anything is solved; ``solve_time`` is each design's share of the batch.
         """
@@ -261,7 +263,12 @@ class DesignProblem:
         # over chunks: 1001 against 1043 on the search's range, 1277 against 1375 on the GA's)
         order = np.argsort([r for _, r in pts], kind="stable")
         parts = _parts(order, batch_rows(E.backend.name))
-        stage1 = [E.submit_many(f1, [p1[j] for j in k], solver, check_hinf,
+        # Stage 1's answers are checked without the frequency sweep when a stage 2 follows:
+        # only γ* is taken from them.  One that becomes the design (its stage 2 failed) is
+        # solved again with the whole check below, as before.  The sweep was four fifths of a
+        # certificate's check (verify_ms_per_certificate 0.24 against 0.05 without it)
+        sweep1 = check_hinf and f2 is None
+        stage1 = [E.submit_many(f1, [p1[j] for j in k], solver, sweep1,
                                 start=[first[j] for j in k]) for k in parts]
         s1s, s2s, stage2 = [None] * len(pts), {}, []
         for k, wait in zip(parts, stage1):
@@ -277,6 +284,12 @@ class DesignProblem:
                     check_hinf, start=[_stage2_start(s1s[j], caps[j]) for j in todo])))
         for todo, wait in stage2:
             s2s.update(zip(todo, wait()))
+        kept = [j for j, s in enumerate(s1s) if s.verified and not sweep1 and check_hinf
+                and not s2s[j].verified]
+        if kept:  # stage-1 points that become designs: the whole check, the whole ladder
+            for j, s in zip(kept, E.solve_many(f1, [p1[j] for j in kept], solver, True,
+                                               start=[first[j] for j in kept])):
+                s1s[j] = s
         return [self._result(pts[j][0], pts[j][1], s1s[j], s2s.get(j), criterion,
                              float(deltas[j]), ell) for j in range(len(pts))]
 

@@ -197,3 +197,44 @@ def test_stage2_from_the_path_gives_the_same_designs_in_fewer_newton_steps(monke
         assert abs(ld_a - ld_b) <= tol * (1 + abs(ld_b)), (a.eps, a.rho, ld_a, ld_b)
         assert np.max(np.abs(a.K - b.K)) <= 1e-3 * np.max(np.abs(b.K)), (a.eps, a.rho)
     assert n_path < 0.8 * n_answer, (n_path, n_answer)
+
+
+def test_stage1_is_swept_only_when_it_is_the_design(monkeypatch):
+    """With a stage 2 to follow, stage 1's answers are checked without the frequency sweep
+    (their swept H∞ norm is not computed), and the designs carry stage 2's swept check; where
+    stage 2 fails, the stage-1 point that becomes the design is solved again with the sweep
+    (its norm swept, below its γ)."""
+    from jaxsusp import lmi, synthesis
+
+    rng = np.random.default_rng(7)
+    eps, rho = rng.uniform(0.05, 0.95, 6), 10 ** rng.uniform(-7, -3, 6)
+    P = synthesis.DesignProblem(backend="jax")
+    swept: list = []
+    verify_many = lmi.LMIEngine.verify_many
+
+    def recorded(self, cands, points, *, check_hinf=True, ellipsoid=False):
+        swept.append(check_hinf)
+        return verify_many(self, cands, points, check_hinf=check_hinf, ellipsoid=ellipsoid)
+
+    monkeypatch.setattr(lmi.LMIEngine, "verify_many", recorded)
+    good = P.design_many(eps, rho)
+    assert swept == [False, True]  # stage 1 unswept, stage 2 swept (one part each)
+    assert all(d.verified and d.criterion == "logdet" and np.isfinite(d.verification.hinf)
+               and d.verification.hinf < d.gamma for d in good)
+
+    submit = lmi.LMIEngine.submit_many
+
+    def stage2_fails(self, form, points, solver="auto", check_hinf=True, start=None):
+        wait = submit(self, form, points, solver, check_hinf, start)
+        if form.key == "min_gamma":
+            return wait
+        return lambda: [lmi.Solution(lmi.Status.UNVERIFIED, s.eps, s.rho) for s in wait()]
+
+    monkeypatch.setattr(lmi.LMIEngine, "submit_many", stage2_fails)
+    swept.clear()
+    kept = P.design_many(eps, rho)
+    assert swept == [False, True, True]  # stage 1, stage 2, stage 1 again with the sweep
+    for a, b in zip(kept, good):
+        assert a.verified and a.criterion == "min_gamma" and "stage-1 point kept" in a.reason
+        assert np.isfinite(a.verification.hinf) and a.verification.hinf < a.gamma
+        assert a.gamma_star == b.gamma_star
