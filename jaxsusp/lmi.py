@@ -39,7 +39,7 @@ import cvxpy as cp
 import numpy as np
 
 from .errors import InputError
-from .lmi_backends import BACKENDS, SOLVERS, Backend, TryOutcome  # noqa: F401 (API)
+from .lmi_backends import BACKENDS, SOLVERS, Backend, Path, TryOutcome  # noqa: F401 (API)
 from .lmi_blocks import (DEFAULT_SCALING, PlantLMIData, Scaled, blkdiag,  # noqa: F401 (API)
                          lmi23_expr, phi19_expr, plant_data, scalar_block, scale_plant, sym)
 from .params import PlantParams, plant_params
@@ -107,9 +107,10 @@ class Solution:
     verification: Verification | None = None
     notes: tuple[str, ...] = ()
     solve_time: float = 0.0  #: backend plus verification [s]
-    #: the backend's centred points on the way to Q (scaled solver coordinates, the most
-    #: central first, each (f₀, (Q̃, μ, g, Ỹ...))): starts for a later stage, never checked
-    path: tuple = field(default=(), repr=False, compare=False)
+    #: the backend's centred points on the way to Q (:class:`~jaxsusp.lmi_backends.Path`,
+    #: scaled solver coordinates (Q̃, μ, g, Ỹ...)) or None: starts for a later stage, never
+    #: checked
+    path: Path | None = field(default=None, repr=False, compare=False)
 
     @property
     def verified(self) -> bool:

@@ -26,6 +26,7 @@ import hashlib
 import io
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import cvxpy as cp
 import numpy as np
@@ -52,8 +53,17 @@ class VarMap:
     @functools.cached_property
     def solver(self) -> np.ndarray:
         """(m, size): the least-squares map from a flattened value to the m coordinates
-        (a pseudo-inverse, once: ``coordinates`` ran 995 lstsq calls in a batch of 100)."""
-        return np.linalg.pinv(self.basis.reshape(len(self.basis), -1).T)
+        (a pseudo-inverse, once: ``coordinates`` ran 995 lstsq calls in a batch of 100).
+
+        For a basis of disjoint supports (every one :func:`_basis` makes) that is the basis
+        divided by each member's squared norm, exactly (entries 1 and 1/2): a batch's
+        coordinates are then the same bit for bit whatever the number of rows (numpy's
+        pseudo-inverse left entries like 1e-17 that BLAS summed in another order for one row)."""
+        Bf = self.basis.reshape(len(self.basis), -1)
+        gram = Bf @ Bf.T
+        if np.array_equal(gram, np.diag(np.diagonal(gram))) and np.all(np.diagonal(gram) > 0):
+            return Bf / np.diagonal(gram)[:, None]
+        return np.linalg.pinv(Bf.T)
 
 
 @dataclass(frozen=True)
@@ -81,6 +91,26 @@ class AffineSDP:
         """Barrier parameter: the sum of all block sizes (the duality gap is ≤ m/t)."""
         return int(sum(s * C.shape[0] for s, C in self.groups.items()))
 
+    def phat_many(self, assignments: Sequence) -> np.ndarray:
+        """p̂ (B, P+1) of many assignments, one array per parameter; a row that
+        :meth:`phat` refuses (a missing or unusable value) is NaN."""
+        B, width = len(assignments), 1 + sum(self.sizes)
+        try:
+            out = np.concatenate([np.ones((B, 1))] + [
+                np.array([np.asarray(a[par], float).reshape(-1) for a in assignments]).reshape(B, -1)
+                for par in self.params], axis=1)
+            if out.shape == (B, width):
+                return out
+        except (KeyError, ValueError, TypeError):
+            pass
+        rows = np.full((B, width), np.nan)  # row by row, to find the bad ones
+        for j, a in enumerate(assignments):
+            try:
+                rows[j] = self.phat(a)
+            except (Unsupported, ValueError, TypeError):
+                pass
+        return rows
+
     def phat(self, assignment) -> np.ndarray:
         """p̂ (P+1,) of one assignment {Parameter: value}; a missing value raises."""
         out = [np.ones(1)]
@@ -92,11 +122,17 @@ class AffineSDP:
 
     def coordinates(self, values) -> np.ndarray:
         """x (n,) from {Variable: value}; variables not given are 0 (least squares per basis)."""
-        x = np.zeros(self.n)
-        for v, val in values.items():
+        return self.coordinates_many(list(values), [tuple(values.values())])[0]
+
+    def coordinates_many(self, read, rows: Sequence[tuple]) -> np.ndarray:
+        """x (B, n) from B tuples of values of the variables ``read`` (in that order), one
+        product per variable (the others 0): :meth:`coordinates` of each row."""
+        x = np.zeros((len(rows), self.n))
+        for i, v in enumerate(read):
             if v in self.vars:
                 m = self.vars[v]
-                x[m.offset:m.offset + len(m.basis)] = m.solver @ np.asarray(val, float).reshape(-1)
+                vals = np.array([np.asarray(r[i], float).reshape(-1) for r in rows])
+                x[:, m.offset:m.offset + len(m.basis)] = vals @ m.solver.T
         return x
 
     def values(self, x: np.ndarray, read) -> tuple:

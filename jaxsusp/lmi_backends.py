@@ -49,9 +49,32 @@ class Answer:
     solver_status: str  #: the backend's own word: for the notes, never for a decision
     values: tuple | None = None  #: values of the variables asked for, in that order
     seconds: float = 0.0
-    #: an interior-point backend's centred points on the way to ``values`` (each a tuple like
-    #: it, with f₀ first: (f₀, values)), the most central first; empty for the others
-    path: tuple = ()
+    #: an interior-point backend's centred points on the way to ``values``; None for the others
+    path: "Path | None" = None
+
+
+@dataclass(frozen=True)
+class Path:
+    """Centred points of a barrier method on its way to an answer, the most central first.
+
+    ``f0`` (k,): the objective at each (NaN for an unused slot); ``values``: the variables
+    asked for, each stacked (k, *shape), as :attr:`Answer.values` holds one point.
+    """
+
+    f0: np.ndarray
+    values: tuple
+
+    def __len__(self) -> int:
+        return int(np.sum(np.isfinite(self.f0)))
+
+    def point(self, k: int) -> tuple:
+        """The k-th point's values, as :attr:`Answer.values`."""
+        return tuple(v[k] for v in self.values)
+
+    def first_below(self, limit: float) -> tuple | None:
+        """The most central point whose objective is below ``limit``, or None."""
+        below = np.flatnonzero(self.f0 < limit)
+        return self.point(int(below[0])) if below.size else None
 
 
 class Backend(Protocol):

@@ -369,6 +369,7 @@ class BatchedSDP:
         G, self._group_G = (None, None) if sdp.G is None else restricted(sdp.G)
         self._tensors = ([np.asarray(C) for C in tensors], np.asarray(sdp.c), G)
         self._on: dict = {}  # device → the tensors placed there
+        self._run: dict = {}  # device → its chunks' program (programs.bind)
 
     def _placed(self, device):
         """The formulation's tensors on ``device`` (placed once)."""
@@ -429,9 +430,12 @@ class BatchedSDP:
         with jax.enable_x64(True):
             rows = jax.device_put((np.concatenate([phat, np.repeat(phat[:1], k, 0)]),
                                    np.concatenate([start, np.repeat(start[:1], k, 0)])), device)
-            out = programs.call(
-                _solve_batch, dict(tensors=tensors, c=c, G=G, phat=rows[0], start=rows[1]),
-                dict(groups=self._groups, group_G=self._group_G, m=self.sdp.m, opts=self.opts), "lmi")
+            dynamic = dict(tensors=tensors, c=c, G=G, phat=rows[0], start=rows[1])
+            if device not in self._run:  # every chunk has the same shapes: found once
+                self._run[device] = programs.bind(
+                    _solve_batch, dynamic, dict(groups=self._groups, group_G=self._group_G,
+                                                m=self.sdp.m, opts=self.opts), "lmi")
+            out = self._run[device](dynamic)
         return B, out
 
     def _collect(self, B: int, out) -> Result:

@@ -10,7 +10,7 @@ import numpy as np
 
 from . import programs
 from .lmi_affine import Unsupported, extract
-from .lmi_backends import Answer, Attempt, CvxpyBackend, TryOutcome
+from .lmi_backends import Answer, Attempt, CvxpyBackend, Path, TryOutcome
 from .lmi_ipm import FAILED, INFEASIBLE, OPTIMAL, BatchedSDP, IPMOptions
 
 _WORDS = {OPTIMAL: "optimal", INFEASIBLE: "infeasible", FAILED: "failed"}
@@ -70,17 +70,12 @@ class JaxBackend:
         if isinstance(S, str):
             out = [Answer(TryOutcome.FAILED, f"unsupported formulation ({S})")] * len(assignments)
             return lambda: out
-        rows = []
-        for a in assignments:
-            try:
-                rows.append(S.sdp.phat(a))
-            except (Unsupported, ValueError, TypeError):  # a member without usable values
-                rows.append(np.full(1 + sum(S.sdp.sizes), np.nan))
+        rows = S.sdp.phat_many(assignments)  # a member without usable values: a NaN row
         x0 = np.full((len(rows), S.sdp.n), np.nan)
-        for j, vals in enumerate(start or []):
-            if vals is not None:
-                x0[j] = S.sdp.coordinates(dict(zip(read, vals)))
-        wait = S.submit(np.array(rows).reshape(len(rows), -1), x0)
+        given = [j for j, vals in enumerate(start or []) if vals is not None]
+        if given:  # one product per variable for the batch
+            x0[given] = S.sdp.coordinates_many(read, [start[j] for j in given])
+        wait = S.submit(rows, x0)
         t_submit = time.perf_counter() - t0
         return lambda: self._answers(S, wait, t_submit, len(assignments), read)
 
@@ -94,8 +89,7 @@ class JaxBackend:
         for j, (st, it) in enumerate(zip(res.status, res.iterations)):
             word = f"{_WORDS.get(int(st), 'failed')} ({int(it)} Newton steps)"
             if st == OPTIMAL:
-                path = tuple((float(f), tuple(v[j, k] for v in on_path))
-                             for k, f in enumerate(res.path_f0[j]) if np.isfinite(f))
+                path = Path(res.path_f0[j], tuple(v[j] for v in on_path))
                 out.append(Answer(TryOutcome.SOLVED, word, tuple(v[j] for v in stacked), dt,
                                   path))
             else:

@@ -25,6 +25,7 @@ import functools
 import hashlib
 import os
 from pathlib import Path
+from typing import Callable
 
 import jax
 import numpy as np
@@ -120,11 +121,20 @@ def _stored(fun, tree, leaves, statics: dict, path: Path | None):
 def call(fun, dynamic: dict, statics: dict, name: str) -> list:
     """``fun(**dynamic, **statics)``'s output leaves (a list), from a stored program if one
     matches; ``fun`` is jitted with ``statics`` static.  ``name`` names the stored files."""
+    return bind(fun, dynamic, statics, name)(dynamic)
+
+
+def bind(fun, dynamic: dict, statics: dict, name: str) -> Callable[[dict], list]:
+    """:func:`call` for arguments like ``dynamic`` (the same structure, shapes, dtypes and
+    shardings), found once: the function returned runs it on such arguments.
+
+    Why: finding the program keys every argument (shape, dtype, sharding) and the statics, 0.3
+    to 0.8 ms a call; the LMI solver calls one program 26 times a batch of 100 designs."""
     leaves, tree = jax.tree_util.tree_flatten(dynamic)
     run = _stored(fun, tree, leaves, statics, _path(tree, leaves, statics, name))
     if run is None:  # off, or it did not export: the function as it is
-        return jax.tree_util.tree_leaves(fun(**dynamic, **statics))
-    return list(run(*leaves))
+        return lambda d: jax.tree_util.tree_leaves(fun(**d, **statics))
+    return lambda d: list(run(*jax.tree_util.tree_leaves(d)))
 
 
 def prepare(fun, dynamic: dict, statics: dict, name: str) -> bool:

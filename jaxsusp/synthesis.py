@@ -375,10 +375,8 @@ def _stage2_start(s1: Solution, cap: float):
     """Where stage 2 may begin: a centred point of stage 1's path, well inside γ ≤ cap, or
     the stage-1 solution itself."""
     limit = (s1.gamma_solver + STAGE2_START_SHARE * (cap - s1.gamma_solver)) ** 2
-    for f0, values in s1.path:
-        if f0 < limit:
-            return values
-    return s1
+    central = None if s1.path is None else s1.path.first_below(limit)
+    return s1 if central is None else central
 
 
 def design_many(eps, rho, criterion: str = DEFAULT_CRITERION, delta=DEFAULT_DELTA,

@@ -156,9 +156,14 @@ def test_the_path_is_centred_points_strictly_inside_every_stage1_constraint(engi
     sols = E.solve_many(form, pts, solver="jax", start=lmi_start.stage1_starts(E, form, pts))
     for pt, s in zip(pts, sols):
         assert s.verified and len(s.path) >= 3, (pt, len(s.path))
-        f0 = np.array([f for f, _ in s.path])
+        f0 = s.path.f0[: len(s.path)]
+        assert np.all(np.isnan(s.path.f0[len(s.path):]))
         assert np.all(np.diff(f0) < 0) and f0[-1] > s.gamma_solver**2, (pt, f0)
-        for f, values in s.path:
+        got = s.path.first_below(f0[1] * (1 + 1e-12))  # the first below: the second point
+        assert all(np.array_equal(a, b) for a, b in zip(got, s.path.point(1)))
+        assert s.path.first_below(s.gamma_solver**2) is None
+        for k, f in enumerate(f0):
+            values = s.path.point(k)
             assert float(values[2]) == pytest.approx(f, rel=1e-12)  # f₀ is γ² there
             eigs = _min_eigs(E, form, pt, values)
             assert min(eigs) > 0, (pt, f, eigs)
