@@ -312,10 +312,10 @@ class LMIEngine:
         except np.linalg.LinAlgError:
             return np.full((2, 6), np.nan)
 
-    def _scaled(self, s: Solution | tuple | None) -> tuple | None:
+    def _scaled(self, s: Solution | tuple | list | None) -> tuple | list | None:
         """A verified solution's (Q̃, μ, g, Ỹ...) in the solver's coordinates (or None); a
-        tuple is already that (:func:`jaxsusp.lmi_start.stage1_starts`)."""
-        if isinstance(s, tuple):
+        tuple is already that, a list candidates of that (:func:`jaxsusp.lmi_start.stage1_starts`)."""
+        if isinstance(s, (tuple, list)):
             return s
         if s is None or not s.verified:
             return None

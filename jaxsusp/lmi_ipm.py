@@ -46,10 +46,12 @@ import numpy as np
 
 from . import programs
 from .lmi_affine import AffineSDP
-from .lmi_terms import (ALPHAS, blocks_at, chol, gershgorin, is_pd, logdet_terms, newton_step,
+from .lmi_terms import (ALPHAS, blocks_at, gershgorin, logdet_small, logdet_terms, newton_step,
                         phi_change, restricted, split_blocks)
 
 RUNNING, OPTIMAL, INFEASIBLE, FAILED = 0, 1, 2, 3
+#: candidate starts per row (``BatchedSDP.solve``): the first strictly feasible one is used
+STARTS = 4
 #: centred points of phase 2 a solve returns besides its answer (from the first t on; stage 1
 #: raises t about 7 times).  Stage 2 starts from one of stage 1's (``synthesis``)
 PATH_POINTS = 8
@@ -269,8 +271,9 @@ def _barrier(Fa, groups, c, G, m, z0, opts: IPMOptions, R1, R2):
 def _solve(tensors, groups, c, G, phat, start, m: int, opts: IPMOptions):
     """Phase 1, then phase 2, for one member from its p̂ (P+1,).
 
-    ``start`` (n,): a point to begin phase 2 from if it is strictly inside every block and the
-    box (NaN: none); phase 1 then ends at its first step.  Returns x (n,), status, Newton
+    ``start`` (STARTS, n): points to begin phase 2 from, the first of them that is strictly
+    inside every block and the box (NaN rows: none); phase 1 then ends at its first step, and
+    runs from x = 0 where none is.  Returns x (n,), status, Newton
     steps of both phases, f₀(x).  ``tensors`` (k, P+1, n_g+1, s, s) depend on the coordinates
     of ``groups[g]`` only; ``G`` is None or (its tensor (P+1, n_G+1, s, s), its Group).
     """
@@ -286,10 +289,17 @@ def _solve(tensors, groups, c, G, phat, start, m: int, opts: IPMOptions):
                                                + F.shape[-2:])], 1) for F in Fs]
     groups_a = tuple(g.with_identity(n) for g in groups)
     s0 = 1.0 + jnp.maximum(0.0, -jnp.min(jnp.array([jnp.min(gershgorin(F[:, 0])) for F in Fs])))
-    xs = jnp.where(jnp.isfinite(start), start, 0.0)
     box2 = opts.box if G is None or opts.box_logdet is None else opts.box_logdet
-    use = (jnp.all(jnp.isfinite(start)) & jnp.all(jnp.abs(xs) < box2)
-           & jnp.all(jnp.array([jnp.all(is_pd(chol(M))) for M in blocks_at(Fs, groups, xs)])))
+
+    def inside(x):  # strictly inside every block and the box (NaN: no)
+        xs = jnp.where(jnp.isfinite(x), x, 0.0)
+        return (jnp.all(jnp.isfinite(x)) & jnp.all(jnp.abs(xs) < box2)
+                & jnp.all(jnp.array([jnp.all(logdet_small(M)[1])
+                                     for M in blocks_at(Fs, groups, xs)])))
+
+    ok = jax.vmap(inside)(start)
+    use = jnp.any(ok)
+    xs = jnp.where(use, start[jnp.argmax(ok)], 0.0)
     z0 = jnp.where(use, jnp.append(xs, -1e-300), jnp.append(jnp.zeros(n), s0))
     x, status, it, f0, path, path_f0 = _barrier(Fa, groups_a, None if G is not None else cm,
                                                 None if G is None else (Gm, G[1]), m + 2 * n,
@@ -308,7 +318,7 @@ def _fields_of(r) -> tuple:
 
 @partial(jax.jit, static_argnames=("groups", "group_G", "m", "opts"))
 def _solve_batch(tensors, c, G, phat, start, groups, group_G, m: int, opts: IPMOptions):
-    """:func:`_solve` vmapped over the rows of p̂ (B, P+1) and start (B, n); float64.
+    """:func:`_solve` vmapped over the rows of p̂ (B, P+1) and start (B, STARTS, n); float64.
     ``groups``, ``group_G``: the :class:`~jaxsusp.lmi_terms.Group` of each tensor and of G."""
     GG = None if G is None else (G, group_G)
     return jax.vmap(lambda p, z: _solve(tensors, groups, c, GG, p, z, m, opts))(phat, start)
@@ -381,7 +391,8 @@ class BatchedSDP:
     def solve(self, phat: np.ndarray, start: np.ndarray | None = None) -> Result:
         """Solve for every row of ``phat`` (B, P+1); rows may hold NaN (that row FAILS).
 
-        ``start`` (B, n), NaN rows for none: strictly feasible points to skip phase 1 from.
+        ``start`` (B, n) or (B, J ≤ STARTS, n), NaN for none: points to skip phase 1 from, for
+        each row the first of them that is strictly feasible (the backend checks).
         In chunks of :data:`CHUNK` rows (the last padded, so one shape compiles), dealt out in
         turn to the host's devices and run side by side (measured, 64 two-stage designs of the
         search's range in one process, 3 interleaved runs: 99–104 designs/s against 51–54 with
@@ -393,13 +404,18 @@ class BatchedSDP:
         """:meth:`solve`, begun: every chunk is dispatched now, and the function returned
         waits for them (JAX runs the dispatched programs asynchronously)."""
         phat = np.asarray(phat, float)
-        start = (np.full((len(phat), self.sdp.n), np.nan) if start is None
+        start = (np.full((len(phat), 1, self.sdp.n), np.nan) if start is None
                  else np.asarray(start, float))
+        start = start[:, None] if start.ndim == 2 else start
+        if start.shape[1] > STARTS:
+            raise ValueError(f"at most {STARTS} starts a row, got {start.shape[1]}")
+        start = np.concatenate([start, np.full((len(start), STARTS - start.shape[1], self.sdp.n),
+                                               np.nan)], axis=1)  # one shape compiles
         # Rows with a start first: a chunk runs as long as its slowest member, and a start
         # saves about a third of stage 1's Newton steps.  Stage 1 on 96 points of the GA's
         # range (60 and 44 of them with a start, two seeds), Newton steps summed over chunks:
         # 673 and 716 in this order, 798 and 808 in the given one, 846 and 848 without starts
-        order = np.argsort(~np.all(np.isfinite(start), axis=1), kind="stable")
+        order = np.argsort(~np.any(np.all(np.isfinite(start), axis=2), axis=1), kind="stable")
         back = np.argsort(order)
         wait = self._submit_rows(phat[order], start[order])
 

@@ -53,7 +53,8 @@ class JaxBackend:
 
     def solve(self, problem, assignments, attempt, read, start=None) -> list[Answer]:
         """One rung for all assignments; ``start`` (optional): per assignment, values of
-        ``read`` (or None) to begin phase 2 from where they are strictly feasible."""
+        ``read`` (or None, or a list of such candidates, at most ``lmi_ipm.STARTS``) to begin
+        phase 2 from, the first of them that is strictly feasible."""
         return self.submit(problem, assignments, attempt, read, start)()
 
     def submit(self, problem, assignments, attempt, read, start=None):
@@ -71,10 +72,15 @@ class JaxBackend:
             out = [Answer(TryOutcome.FAILED, f"unsupported formulation ({S})")] * len(assignments)
             return lambda: out
         rows = S.sdp.phat_many(assignments)  # a member without usable values: a NaN row
-        x0 = np.full((len(rows), S.sdp.n), np.nan)
-        given = [j for j, vals in enumerate(start or []) if vals is not None]
-        if given:  # one product per variable for the batch
-            x0[given] = S.sdp.coordinates_many(read, [start[j] for j in given])
+        # per assignment None, values of ``read``, or a list of such candidates (the first
+        # strictly feasible one is used)
+        cands = [[] if v is None else list(v) if isinstance(v, list) else [v]
+                 for v in (start or [None] * len(rows))]
+        x0 = np.full((len(rows), max([1] + [len(c) for c in cands]), S.sdp.n), np.nan)
+        where = [(j, k) for j, c in enumerate(cands) for k in range(len(c))]
+        if where:  # one product per variable for the batch
+            j, k = np.array(where).T
+            x0[j, k] = S.sdp.coordinates_many(read, [cands[a][b] for a, b in where])
         wait = S.submit(rows, x0)
         t_submit = time.perf_counter() - t0
         return lambda: self._answers(S, wait, t_submit, len(assignments), read)

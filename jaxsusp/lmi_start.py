@@ -15,9 +15,19 @@ and tr Q̃ ≤ TRACE), and each design point of the band starts from it, scaled 
   also the ellipsoid bound Q̃₅₅ ≤ e when it is posed.  Below λ = LAMBDA_MIN (large ρ_p) such a
   start was measured to save nothing, and the point gets none.
 
-A start is only a hint: the JAX backend uses it where it is strictly inside every block and
-the box (:func:`jaxsusp.lmi_ipm._solve`), and runs phase 1 otherwise; cvxpy's rungs ignore it.
-What is accepted is unchanged (the same independent verification).
+That point is far from the central path, and the first centring from it took about 18 of
+stage 1's 35 Newton steps (a drift of Q̃₀₁ to near the box, and γ² from 1e3/λ down to
+about 1.4·γ*²).  So each point is given, before it, up to :data:`CANDIDATES` *central
+references*: per band, stage 1 solved once by the JAX rung at (the band's lower ε, ρ_ref)
+for each ρ_ref of :data:`RHO_REFS`, and the centred point :data:`CENTRAL` of its path kept
+(:func:`central_references`, stored beside the programs as ``central-KEY.npz``).  A point
+gets those of its band with ρ_ref ≥ ρ_p, the nearest first: (23) is then looser for it than
+for the reference at the same ε.  They carry no guarantee ((19) moves with ε inside the
+band): they are candidates, and the backend takes the first that is strictly feasible.
+
+A start is only a hint: the JAX backend uses the first candidate that is strictly inside
+every block and the box (:func:`jaxsusp.lmi_ipm._solve`), and runs phase 1 where none is;
+cvxpy's rungs ignore it.  What is accepted is unchanged (the same independent verification).
 """
 
 from __future__ import annotations
@@ -33,7 +43,9 @@ import numpy as np
 
 from . import programs
 from .io import write_atomic
+from .lmi import LMIPoint
 from .lmi_blocks import phi19_expr
+from .lmi_ipm import STARTS
 
 #: edges of the ε bands, one reference point each; a point outside gets no start.  Stage 1 on
 #: 96 points of the search's range, Newton steps summed over chunks of 8: one band
@@ -46,6 +58,17 @@ TRACE = 1e4  #: tr Q̃ ≤ TRACE bounds the reference problem (scaled coordinate
 #: 96 points, rows with a start solved first: 0 (all) 799, 1e-3 703, 1e-2 673, 1e-1 721,
 #: no start 842
 LAMBDA_MIN = 1e-2
+#: ρ_p of the central references: per band, stage 1 solved at (band's lower ε, each of these)
+#: by the JAX rung, once per plant, formulation and solver version (50 solves, one batch).
+#: Stage 1 + stage 2 Newton steps summed over chunks of 8, 96 points (search's range | GA's),
+#: with CENTRAL 2: 527 | 762 against 689 | 860 with the scaled reference points alone
+RHO_REFS = tuple(10.0**k for k in range(-7, 3))
+#: the centred point of each reference's path taken: the same points, 0: 543 | 733, 1: 523 |
+#: 745, 2: 527 | 762, 3: 574 | 812 (with stage 2's STAGE2_START_SHARE at ½); 1 and ¾: 516 |
+#: 729 (second seed 526 | 753)
+CENTRAL = 1
+#: central references a point is given at most (then its scaled reference point)
+CANDIDATES = STARTS - 1
 
 
 def _reference(sc, lo: float, hi: float) -> tuple | None:
@@ -121,11 +144,83 @@ def bank(engine) -> tuple:
     return _memo[key]
 
 
-def stage1_starts(engine, form, points: Sequence) -> list[tuple | None]:
-    """Per point, a start for the stage-1 formulation ``form`` in the solver's coordinates
-    (Q̃, μ, γ², Ỹ1, Ỹ2), or None (no band, or λ < :data:`LAMBDA_MIN`)."""
+def _central_solved(engine, form) -> dict:
+    """The central references of every band and ρ_p of :data:`RHO_REFS`: arrays (bands,
+    refs, ...) of Q̃, μ, g, Ỹ1, Ỹ2 and ``ok`` (False where the solve gave no such point)."""
+    bands, refs = len(BANDS) - 1, len(RHO_REFS)
+    pts = [LMIPoint(lo, r) for lo in BANDS[:-1] for r in RHO_REFS]
+    first = stage1_starts(engine, form, pts, with_central=False)
+    sols = engine.solve_many(form, pts, solver="jax", check_hinf=False, start=first)
+    out = dict(ok=np.zeros(bands * refs, bool), Q=np.zeros((bands * refs, 6, 6)),
+               mu=np.zeros(bands * refs), g=np.zeros(bands * refs),
+               Y1=np.zeros((bands * refs, 1, 6)), Y2=np.zeros((bands * refs, 1, 6)))
+    for j, s in enumerate(sols):
+        if s.verified and s.path is not None and len(s.path) > CENTRAL:
+            out["ok"][j] = True
+            for name, v in zip(("Q", "mu", "g", "Y1", "Y2"), s.path.point(CENTRAL)):
+                out[name][j] = v
+    return {k: v.reshape((bands, refs) + v.shape[1:]) for k, v in out.items()}
+
+
+def central_references(engine, form) -> dict:
+    """:func:`_central_solved`, from the program cache's folder when stored there
+    (``central-KEY.npz``), else solved and stored; once per process."""
+    h = hashlib.sha256(_key(engine.sc).encode())
+    h.update(repr((RHO_REFS, CENTRAL, bool(form.ellipsoid), engine.force_region,
+                   getattr(engine.backend, "opts", None))).encode())
+    key = h.hexdigest()[:32]
+    if key in _memo:
+        return _memo[key]
+    folder = programs.cache_dir()
+    path = None if folder is None else Path(folder) / f"central-{key}.npz"
+    got = None
+    if path is not None and path.is_file():
+        try:
+            with np.load(path) as z:
+                got = {k: z[k] for k in ("ok", "Q", "mu", "g", "Y1", "Y2")}
+        except (OSError, KeyError, ValueError):
+            got = None  # an unreadable file is solved again and replaced
+    if got is None:
+        got = _central_solved(engine, form)
+        if path is not None:
+            buf = io.BytesIO()
+            np.savez(buf, **got)
+            try:
+                write_atomic(path, buf.getvalue())
+            except OSError:
+                pass  # the cache only saves time
+    _memo[key] = got
+    return got
+
+
+def stage1_starts(engine, form, points: Sequence, with_central: bool = True) -> list:
+    """Per point, starts for the stage-1 formulation ``form`` in the solver's coordinates
+    (Q̃, μ, γ², Ỹ1, Ỹ2): a list of candidates, the central references of its band with
+    ρ_ref ≥ ρ_p first (nearest first, :data:`CANDIDATES` at most; only hints: the backend
+    uses the first that is strictly feasible) and then the band's scaled reference point, or
+    None (none at all).  ``with_central=False``: the scaled reference point alone, or None (no
+    band, or λ < :data:`LAMBDA_MIN`)."""
     if engine.fixed_gains:  # certification: Y = K·Q, no free Ỹ to start from
         return [None] * len(points)
+    scaled = _scaled_starts(engine, form, points)
+    if not with_central:
+        return scaled
+    C = central_references(engine, form)
+    out = []
+    for pt, s in zip(points, scaled):
+        k = int(np.searchsorted(BANDS, float(pt.eps), side="right")) - 1
+        cands = []
+        if 0 <= k < len(BANDS) - 1:
+            for j in np.flatnonzero(np.asarray(RHO_REFS) >= float(pt.rho) * (1 - 1e-12)):
+                if C["ok"][k, j] and len(cands) < CANDIDATES:
+                    cands.append(tuple(C[v][k, j] for v in ("Q", "mu", "g", "Y1", "Y2")))
+        cands += [] if s is None else [s]
+        out.append(cands or None)
+    return out
+
+
+def _scaled_starts(engine, form, points: Sequence) -> list[tuple | None]:
+    """Per point, the band's reference point scaled into (23), or None."""
     refs = bank(engine)
     # each reference's max_i Ỹ_i Q̃⁻¹ Ỹ_iᵀ, which (23) bounds by c
     quads = [None if r is None else max((Yi @ np.linalg.solve(r[0], Yi.T)).item()

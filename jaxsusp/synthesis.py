@@ -367,8 +367,11 @@ def design(eps: float, rho: float, criterion: str = DEFAULT_CRITERION,
 
 
 #: Stage 2 starts from the most central point of stage 1's path whose γ is below
-#: γ* + STAGE2_START_SHARE·(cap − γ*) (the verified stage-1 point where none is)
-STAGE2_START_SHARE = 0.5
+#: γ* + STAGE2_START_SHARE·(cap − γ*) (the verified stage-1 point where none is).  Stage 2's
+#: Newton steps summed over chunks of 8, 96 points (search's range | GA's): from the stage-1
+#: point 353 | 357; from the path ¼: 227, ½: 215 | 237, ¾: 213 | 227 (stage 1 from the
+#: scaled reference points); with the central references (lmi_start) ½: 223 | 242, ¾: 216 | 226
+STAGE2_START_SHARE = 0.75
 
 
 def _stage2_start(s1: Solution, cap: float):

@@ -46,7 +46,7 @@ def test_starts_are_strictly_inside_every_stage1_constraint(engine, ellipsoid):
     E = engine
     form = E.problem("min_gamma", ellipsoid=ellipsoid)
     pts = [LMIPoint(e, r) for e, r in POINTS]
-    starts = lmi_start.stage1_starts(E, form, pts)
+    starts = lmi_start.stage1_starts(E, form, pts, with_central=False)
     assert starts[-2] is None and starts[-1] is None
     given = [(pt, s) for pt, s in zip(pts, starts) if s is not None]
     assert len(given) >= 8, [pt for pt, s in zip(pts, starts) if s is None]
@@ -63,7 +63,7 @@ def stage1(engine):
     pts = [LMIPoint(e, r) for e, r in POINTS[:8]]
     S = E.backend.batched(form.problem)
     ph = np.array([S.sdp.phat(E.assign(form, pt)) for pt in pts])
-    starts = lmi_start.stage1_starts(E, form, pts)
+    starts = lmi_start.stage1_starts(E, form, pts, with_central=False)
     assert all(s is not None for s in starts)  # these eight are all inside their bands
     x0 = np.array([S.sdp.coordinates(dict(zip([E.Q, E.mu, E.g, *E.Y], s))) for s in starts])
     return S, ph, x0
@@ -82,7 +82,8 @@ def test_stage1_from_a_start_gives_the_same_answers_in_fewer_newton_steps(engine
     # the engine's way (starts, then the independent check of every answer) verifies all
     E, pts = engine, [LMIPoint(e, r) for e, r in POINTS[:8]]
     form = E.problem("min_gamma")
-    sols = E.solve_many(form, pts, solver="jax", start=lmi_start.stage1_starts(E, form, pts))
+    sols = E.solve_many(form, pts, solver="jax",
+                        start=lmi_start.stage1_starts(E, form, pts, with_central=False))
     assert all(s.verified for s in sols)
     np.testing.assert_allclose([s.gamma_solver for s in sols], np.sqrt(started.f0), rtol=1e-12)
     # against Clarabel where its answer verifies: never above by more than 1e-3, and below by
@@ -243,3 +244,61 @@ def test_stage1_is_swept_only_when_it_is_the_design(monkeypatch):
         assert a.verified and a.criterion == "min_gamma" and "stage-1 point kept" in a.reason
         assert np.isfinite(a.verification.hinf) and a.verification.hinf < a.gamma
         assert a.gamma_star == b.gamma_star
+
+
+def test_the_first_strictly_feasible_candidate_is_the_start(stage1):
+    """Of a row's candidate starts the backend takes the first strictly feasible one: an
+    infeasible candidate (x = 0: γ² = 0 violates (19)) before the reference start changes
+    nothing, bit for bit; a row with no feasible candidate runs phase 1, as with none."""
+    S, ph, x0 = stage1
+    alone = S.solve(ph, x0)
+    zero = np.zeros_like(x0)
+    both = S.solve(ph, np.stack([zero, x0], axis=1))
+    np.testing.assert_array_equal(both.x, alone.x)
+    np.testing.assert_array_equal(both.iterations, alone.iterations)
+    none, plain = S.solve(ph, np.stack([zero, zero], axis=1)), S.solve(ph)
+    np.testing.assert_array_equal(none.x, plain.x)
+    np.testing.assert_array_equal(none.iterations, plain.iterations)
+    with pytest.raises(ValueError, match="starts a row"):
+        S.solve(ph, np.repeat(x0[:, None], 5, axis=1))
+
+
+def test_central_references_give_the_same_answers_in_fewer_newton_steps(engine):
+    """Stage 1 from the central references (then the scaled reference point) against the
+    scaled reference point alone, on 24 points of the search's range: every answer verified,
+    γ* within the stopping gap, and fewer Newton steps summed over chunks of 8 (what a
+    batch pays)."""
+    from jaxsusp import lmi_ipm
+
+    E = engine
+    form = E.problem("min_gamma")
+    rng = np.random.default_rng(3)
+    pts = [LMIPoint(e, r) for e, r in zip(rng.uniform(0.05, 0.95, 24),
+                                          np.sort(10 ** rng.uniform(-7, -3, 24)))]
+    steps: list = []
+    collect = lmi_ipm.BatchedSDP._collect
+
+    def counted(self, B, out):
+        r = collect(self, B, out)
+        steps.append(int(r.iterations.max()))
+        return r
+
+    lmi_ipm.BatchedSDP._collect = counted
+    try:
+        refs = lmi_start.central_references(E, form)  # solved (or read) before counting
+        assert refs["ok"].sum() >= 0.8 * refs["ok"].size
+        steps.clear()
+        cands = lmi_start.stage1_starts(E, form, pts)
+        central = E.solve_many(form, pts, solver="jax", start=cands)
+        n_central, steps[:] = sum(steps), []
+        scaled = E.solve_many(form, pts, solver="jax",
+                              start=lmi_start.stage1_starts(E, form, pts, with_central=False))
+        n_scaled = sum(steps)
+    finally:
+        lmi_ipm.BatchedSDP._collect = collect
+    assert all(c is not None and len(c) >= 2 for c in cands)
+    assert all(a.verified and b.verified for a, b in zip(central, scaled))
+    tol = E.backend.opts.tol
+    for a, b in zip(central, scaled):
+        assert abs(a.gamma_solver**2 - b.gamma_solver**2) <= tol * (1 + b.gamma_solver**2)
+    assert n_central < 0.8 * n_scaled, (n_central, n_scaled)
