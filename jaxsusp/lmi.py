@@ -337,9 +337,10 @@ class LMIEngine:
         A point is done at its first answer that passes :meth:`verify`.  Never raises for an
         infeasible or numerically failed point: its :class:`Solution` says so.  ``start``
         (optional, per point): a verified solution of this engine whose (Q, μ, g, Y) the backend
-        may begin from (stage 2 from stage 1's point), or those values in the solver's
-        coordinates (stage 1 from :mod:`jaxsusp.lmi_start`); it changes where a solve starts,
-        never what is accepted.
+        may begin from, or those values in the solver's coordinates (stage 2 from a point of
+        stage 1's path), or a list of such values, candidates of which the backend takes the
+        first strictly feasible one (stage 1 from :mod:`jaxsusp.lmi_start`); it changes where
+        a solve starts, never what is accepted.
         """
         return self.submit_many(form, points, solver, check_hinf, start)()
 

@@ -89,8 +89,9 @@ class Backend(Protocol):
               read: Sequence[cp.Variable], start=None) -> list[Answer]:
         """One :class:`Answer` per assignment (Parameter → value), values of ``read``.
 
-        ``start``: optional per assignment, values of ``read`` (or None) a backend may begin
-        from (a hint: an interior-point backend uses it where it is strictly feasible).
+        ``start``: optional per assignment, values of ``read`` (or None, or a list of such
+        candidates) a backend may begin from (a hint: an interior-point backend uses the first
+        that is strictly feasible).
         """
 
 
