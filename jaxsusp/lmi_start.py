@@ -105,34 +105,49 @@ def _key(sc) -> str:
 _memo: dict = {}  # key → the bank, once per process
 
 
-def _stored_or_solved(key: str, sc) -> tuple:
-    """The references of every band (None where there is none), from the program cache's
-    folder when stored there (``starts-KEY.npz``), else solved and stored."""
+def _cached(name: str, key: str, keys: Sequence[str], solve) -> dict:
+    """The arrays ``keys`` stored beside the programs as ``NAME-KEY.npz`` (the program
+    cache's folder), or ``solve()``'s, then stored there (the cache only saves time: an
+    unreadable or incomplete file is solved again and replaced)."""
     folder = programs.cache_dir()
-    path = None if folder is None else Path(folder) / f"starts-{key}.npz"
+    path = None if folder is None else Path(folder) / f"{name}-{key}.npz"
     if path is not None and path.is_file():
         try:
             with np.load(path) as z:
-                return tuple(None if not z[f"ok{k}"] else (z[f"Q{k}"], float(z[f"mu{k}"]),
-                                                         z[f"Y1{k}"], z[f"Y2{k}"])
-                             for k in range(len(BANDS) - 1))
+                return {k: z[k] for k in keys}
         except (OSError, KeyError, ValueError):
-            pass  # an unreadable file is solved again and replaced
-    bank = tuple(_reference(sc, lo, hi) for lo, hi in zip(BANDS[:-1], BANDS[1:]))
+            pass
+    got = solve()
     if path is not None:
-        arrays = {}
-        for k, r in enumerate(bank):
-            arrays[f"ok{k}"] = np.array(r is not None)
-            Q, mu, Y1, Y2 = r if r is not None else (np.zeros((6, 6)), 0.0, np.zeros((1, 6)),
-                                                    np.zeros((1, 6)))
-            arrays.update({f"Q{k}": Q, f"mu{k}": np.array(mu), f"Y1{k}": Y1, f"Y2{k}": Y2})
         buf = io.BytesIO()
-        np.savez(buf, **arrays)
+        np.savez(buf, **got)
         try:
             write_atomic(path, buf.getvalue())
         except OSError:
-            pass  # the cache only saves time
-    return bank
+            pass
+    return got
+
+
+def _bank_arrays(sc) -> dict:
+    """The references of every band, solved, as arrays (``ok{k}`` False where none)."""
+    arrays = {}
+    for k, (lo, hi) in enumerate(zip(BANDS[:-1], BANDS[1:])):
+        r = _reference(sc, lo, hi)
+        arrays[f"ok{k}"] = np.array(r is not None)
+        Q, mu, Y1, Y2 = r if r is not None else (np.zeros((6, 6)), 0.0, np.zeros((1, 6)),
+                                                np.zeros((1, 6)))
+        arrays.update({f"Q{k}": Q, f"mu{k}": np.array(mu), f"Y1{k}": Y1, f"Y2{k}": Y2})
+    return arrays
+
+
+def _stored_or_solved(key: str, sc) -> tuple:
+    """The references of every band (None where there is none), from ``starts-KEY.npz``
+    beside the programs when stored there, else solved and stored."""
+    n = len(BANDS) - 1
+    keys = [f"{v}{k}" for k in range(n) for v in ("ok", "Q", "mu", "Y1", "Y2")]
+    z = _cached("starts", key, keys, lambda: _bank_arrays(sc))
+    return tuple(None if not z[f"ok{k}"] else (z[f"Q{k}"], float(z[f"mu{k}"]), z[f"Y1{k}"],
+                                               z[f"Y2{k}"]) for k in range(n))
 
 
 def bank(engine) -> tuple:
@@ -169,28 +184,10 @@ def central_references(engine, form) -> dict:
     h.update(repr((RHO_REFS, CENTRAL, bool(form.ellipsoid), engine.force_region,
                    getattr(engine.backend, "opts", None))).encode())
     key = h.hexdigest()[:32]
-    if key in _memo:
-        return _memo[key]
-    folder = programs.cache_dir()
-    path = None if folder is None else Path(folder) / f"central-{key}.npz"
-    got = None
-    if path is not None and path.is_file():
-        try:
-            with np.load(path) as z:
-                got = {k: z[k] for k in ("ok", "Q", "mu", "g", "Y1", "Y2")}
-        except (OSError, KeyError, ValueError):
-            got = None  # an unreadable file is solved again and replaced
-    if got is None:
-        got = _central_solved(engine, form)
-        if path is not None:
-            buf = io.BytesIO()
-            np.savez(buf, **got)
-            try:
-                write_atomic(path, buf.getvalue())
-            except OSError:
-                pass  # the cache only saves time
-    _memo[key] = got
-    return got
+    if key not in _memo:
+        _memo[key] = _cached("central", key, ("ok", "Q", "mu", "g", "Y1", "Y2"),
+                             lambda: _central_solved(engine, form))
+    return _memo[key]
 
 
 def stage1_starts(engine, form, points: Sequence, with_central: bool = True) -> list:

@@ -302,3 +302,32 @@ def test_central_references_give_the_same_answers_in_fewer_newton_steps(engine):
     for a, b in zip(central, scaled):
         assert abs(a.gamma_solver**2 - b.gamma_solver**2) <= tol * (1 + b.gamma_solver**2)
     assert n_central < 0.8 * n_scaled, (n_central, n_scaled)
+
+
+def test_stored_arrays_are_read_back_and_a_damaged_file_is_solved_again(tmp_path, monkeypatch):
+    """The references' store beside the programs: solved once and written, then read back
+    without solving; a damaged or incomplete file is solved again and replaced; with the
+    cache off, solved every time and nothing written."""
+    from jaxsusp import programs
+
+    calls = []
+
+    def solve():
+        calls.append(1)
+        return {"ok": np.array([True, False]), "Q": np.arange(4.0).reshape(2, 2)}
+
+    monkeypatch.setattr(programs, "cache_dir", lambda: tmp_path)
+    first = lmi_start._cached("central", "k1", ("ok", "Q"), solve)
+    again = lmi_start._cached("central", "k1", ("ok", "Q"), solve)
+    assert len(calls) == 1 and (tmp_path / "central-k1.npz").is_file()
+    for a, b in ((first, again), (again, solve())):
+        assert all(np.array_equal(a[k], b[k]) for k in ("ok", "Q"))
+    calls.clear()
+    (tmp_path / "central-k1.npz").write_bytes(b"not an npz")
+    lmi_start._cached("central", "k1", ("ok", "Q"), solve)
+    assert len(calls) == 1
+    lmi_start._cached("central", "k1", ("ok", "Q", "missing"), solve)  # incomplete: again
+    assert len(calls) == 2
+    monkeypatch.setattr(programs, "cache_dir", lambda: None)
+    lmi_start._cached("central", "k2", ("ok", "Q"), solve)
+    assert len(calls) == 3 and not (tmp_path / "central-k2.npz").exists()
