@@ -230,7 +230,8 @@ class DesignProblem:
         fallbacks as one design (a failed stage 2 keeps the verified stage-1 point); each
         design is the one it would be alone.  Where a stage 2 follows, stage 1's answers are
         checked without the frequency sweep (``check_hinf``): only γ* is taken from them, and
-        a stage-1 point kept as the design is solved again with the whole check.  ``delta`` is one budget for all, or one per point
+        a stage-1 point kept as the design is solved again with the whole check.
+        ``delta`` is one budget for all, or one per point
         (a GA's third coordinate).  A bad (ε, ρ_p, δ) raises :class:`InputError` before
         anything is solved; ``solve_time`` is each design's share of the batch.
         """
@@ -266,7 +267,8 @@ class DesignProblem:
         # Stage 1's answers are checked without the frequency sweep when a stage 2 follows:
         # only γ* is taken from them.  One that becomes the design (its stage 2 failed) is
         # solved again with the whole check below, as before.  The sweep was four fifths of a
-        # certificate's check (verify_ms_per_certificate 0.24 against 0.05 without it)
+        # certificate's check (bench_lmi's verify_ms_per_certificate, 2026-12-24: 0.35–0.95 ms
+        # with it against 0.08–0.10 without)
         sweep1 = check_hinf and f2 is None
         stage1 = [E.submit_many(f1, [p1[j] for j in k], solver, sweep1,
                                 start=[first[j] for j in k]) for k in parts]
@@ -284,8 +286,8 @@ class DesignProblem:
                     check_hinf, start=[_stage2_start(s1s[j], caps[j]) for j in todo])))
         for todo, wait in stage2:
             s2s.update(zip(todo, wait()))
-        kept = [j for j, s in enumerate(s1s) if s.verified and not sweep1 and check_hinf
-                and not s2s[j].verified]
+        kept = ([j for j, s in enumerate(s1s) if s.verified and not s2s[j].verified]
+                if f2 is not None and check_hinf else [])
         if kept:  # stage-1 points that become designs: the whole check, the whole ladder
             for j, s in zip(kept, E.solve_many(f1, [p1[j] for j in kept], solver, True,
                                                start=[first[j] for j in kept])):

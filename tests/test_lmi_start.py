@@ -215,6 +215,8 @@ def test_stage1_is_swept_only_when_it_is_the_design(monkeypatch):
     rng = np.random.default_rng(7)
     eps, rho = rng.uniform(0.05, 0.95, 6), 10 ** rng.uniform(-7, -3, 6)
     P = synthesis.DesignProblem(backend="jax")
+    # the central references are solved (or read) once, before anything is recorded
+    lmi_start.central_references(P.engine, P.engine.problem("min_gamma"))
     swept: list = []
     verify_many = lmi.LMIEngine.verify_many
 
