@@ -341,15 +341,23 @@ def _batched_as(tree, like):
 #: (the first chunk, whose time is mostly the Rosenbrock group's: 12.7–13.1 against
 #: 13.4–14.0 s); the metrics of all 1600 grid designs bit for bit the same.  In a diverse
 #: batch a member crosses in about 2 % of the intervals (24 rk4x1 grid designs); gathering
-#: up to 1/4 or 1/16 instead of 1/8 was no faster (9.3–9.7, 8.4–9.0 s).
+#: up to 1/4 or 1/16 instead of 1/8 was no faster (9.3–9.7, 8.4–9.0 s).  1/16 for the small
+#: groups of a search generation: 32 of its designs × 7 scenarios (112 members a device, a
+#: capacity of 8) took 0.17–0.18 s against 0.20–0.21 s at 1/8 (capacity 14), 128 designs
+#: 0.53–0.57 s against 0.59–0.60 s (best of 5, two rounds, 2 cores of an AVX2 AMD EPYC).
 #: On bench_sim's alike sets, which cross together, the crossing intervals are few.
-REPEAT_FRACTION = 8
+REPEAT_FRACTION = 16
 REPEAT_MIN = 8
 #: ... in batches of at least this many members per device.  In smaller ones the repeat costs
-#: its kernels' launches more than its arithmetic, and the gathered repeat, a third integrator
-#: in the program, costs tracing: a group of 64 sets × 7 scenarios traced in 1.95 s with it,
-#: 1.21 s without (a search generation's groups, at most 32 × 7, stay below this).
-REPEAT_GATHER_FROM = 128
+#: its kernels' launches more than its arithmetic: 8 designs × 7 scenarios (28 a device) took
+#: 0.085 s gathered against 0.084 s whole.  A search generation's group is above it (its
+#: designs on the 7 train scenarios, 84–112 a device), where almost every interval has a
+#: member that crossed, and the whole-batch repeat doubled the loop's cost: 32 designs
+#: 0.17–0.18 s gathered against 0.25–0.26 s whole (no repeat at all: 0.12 s), the demo's
+#: search 12.9 and 11.9 s against 14.0, 13.0 and 13.5 s, the same records.  The gathered
+#: repeat, a third integrator in the program, costs tracing (a group of 64 sets × 7 scenarios
+#: traced in 1.95 s with it, 1.21 s without), once: the programs are stored.
+REPEAT_GATHER_FROM = 64
 
 
 def _batch_size(axes: tuple) -> int:
