@@ -250,7 +250,8 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
             # Where x6 changed sign the field jumps (see RK4.refine): that member's interval
             # again at refine × substeps steps.  The repeat is computed whenever any member of
             # the batch (over solver.axes) crossed, and taken only by those that did, so that
-            # a member's result never depends on the others in its batch.  The sign is
+            # a member's result does not depend on the others in its batch (but for rounding:
+            # whether its repeat was gathered or the whole batch's, see REPEAT_FRACTION).  The sign is
             # compared at the interval's ends only (a flag per substep cost 16 % of the whole
             # loop instead of 3 %, measured at N = 4096, 2 host devices; the same errors on
             # road (25)).  A NaN member never counts: it must not slow its batch down.
@@ -266,7 +267,7 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
             if table and solver.axes and _batch_size(solver.axes) >= REPEAT_GATHER_FROM:
                 # Few crossed (as in a batch of diverse gain sets, where someone crosses in
                 # almost every interval): repeat those members only, gathered from the batch.
-                axes, cap = solver.axes, _repeat_capacity(solver.axes)
+                axes, cap = solver.axes, repeat_capacity(_batch_size(solver.axes))
 
                 def few():
                     *ins, flat_c = _gathered((x0, w0, row, inputs, c), axes)
@@ -341,20 +342,21 @@ def _batched_as(tree, like):
 #: (the first chunk, whose time is mostly the Rosenbrock group's: 12.7–13.1 against
 #: 13.4–14.0 s); the metrics of all 1600 grid designs bit for bit the same.  In a diverse
 #: batch a member crosses in about 2 % of the intervals (24 rk4x1 grid designs); gathering
-#: up to 1/4 or 1/16 instead of 1/8 was no faster (9.3–9.7, 8.4–9.0 s).  1/16 for the small
-#: groups of a search generation: 32 of its designs × 7 scenarios (112 members a device, a
-#: capacity of 8) took 0.17–0.18 s against 0.20–0.21 s at 1/8 (capacity 14), 128 designs
-#: 0.53–0.57 s against 0.59–0.60 s (best of 5, two rounds, 2 cores of an AVX2 AMD EPYC).
-#: On bench_sim's alike sets, which cross together, the crossing intervals are few.
-REPEAT_FRACTION = 16
+#: up to 1/4 or 1/16 instead of 1/8 was no faster (9.3–9.7, 8.4–9.0 s).
+#: On bench_sim's alike sets, which cross together, the crossing intervals are few, but many
+#: cross in each: 4096 of them at 1/16 ran at 1207–1508 design-sims/s against 1767–1771 at
+#: 1/8 (2 cores of an AVX2 AMD EPYC, 2026-12-25).  A search generation's 32 designs on the 7
+#: train scenarios (112 members a device, of which a few cross in an interval) simulated in
+#: 0.17–0.18 s with a capacity of 8 against 0.20–0.21 s with 14: hence the capacity in whole
+#: multiples of REPEAT_MIN (:func:`repeat_capacity`), 8 for them and 256 for 2048 members.
+REPEAT_FRACTION = 8
 REPEAT_MIN = 8
 #: ... in batches of at least this many members per device.  In smaller ones the repeat costs
 #: its kernels' launches more than its arithmetic: 8 designs × 7 scenarios (28 a device) took
 #: 0.085 s gathered against 0.084 s whole.  A search generation's group is above it (its
 #: designs on the 7 train scenarios, 84–112 a device), where almost every interval has a
 #: member that crossed, and the whole-batch repeat doubled the loop's cost: 32 designs
-#: 0.17–0.18 s gathered against 0.25–0.26 s whole (no repeat at all: 0.12 s), the demo's
-#: search 12.9 and 11.9 s against 14.0, 13.0 and 13.5 s, the same records.  The gathered
+#: 0.20–0.21 s gathered against 0.25–0.26 s whole (no repeat at all: 0.12 s).  The gathered
 #: repeat, a third integrator in the program, costs tracing (a group of 64 sets × 7 scenarios
 #: traced in 1.95 s with it, 1.21 s without), once: the programs are stored.
 REPEAT_GATHER_FROM = 64
@@ -364,9 +366,11 @@ def _batch_size(axes: tuple) -> int:
     return int(np.prod([jax.lax.axis_size(a) for a in axes]))
 
 
-def _repeat_capacity(axes: tuple) -> int:
-    total = _batch_size(axes)
-    return min(total, max(REPEAT_MIN, total // REPEAT_FRACTION))
+def repeat_capacity(members: int) -> int:
+    """Members the gathered repeat integrates in a batch of ``members`` (on one device):
+    1/REPEAT_FRACTION of them rounded down to a multiple of REPEAT_MIN, at least REPEAT_MIN,
+    at most all."""
+    return min(members, max(REPEAT_MIN, members // REPEAT_FRACTION // REPEAT_MIN * REPEAT_MIN))
 
 
 def _gathered(tree, axes: tuple):

@@ -312,6 +312,18 @@ def test_fine_steps_take_no_crossing_repeat(plant, road, reference):
     assert abs(float(m.rms_accel[0]) / ref["rms_accel"] - 1) < 1e-6
 
 
+def test_the_gathered_repeat_takes_whole_multiples_of_its_least_capacity():
+    """The capacity is an eighth of the batch in whole multiples of 8: a search generation's
+    group (16 designs x 7 scenarios a device) gathers 8, not 14; 2048 similar sets 256."""
+    from jaxsusp.rollout import REPEAT_FRACTION, REPEAT_MIN, repeat_capacity
+
+    assert (REPEAT_FRACTION, REPEAT_MIN) == (8, 8)
+    assert [repeat_capacity(n) for n in (4, 8, 64, 112, 127, 128, 2048, 2800)] == [4, 8, 8, 8, 8, 16, 256, 344]
+    for n in range(1, 3000):
+        cap = repeat_capacity(n)
+        assert cap == n if n <= REPEAT_MIN else (cap % REPEAT_MIN == 0 and REPEAT_MIN <= cap <= max(REPEAT_MIN, n // 8))
+
+
 def test_repeating_the_crossing_members_only_equals_repeating_the_batch(plant, road, monkeypatch):
     """The repeat of crossing intervals, computed for the members that crossed only (gathered
     from the batch) or for the whole batch, gives every member the same metrics: the choice
