@@ -347,8 +347,10 @@ def _batched_as(tree, like):
 #: cross in each: 4096 of them at 1/16 ran at 1207–1508 design-sims/s against 1767–1771 at
 #: 1/8 (2 cores of an AVX2 AMD EPYC, 2026-12-25).  A search generation's 32 designs on the 7
 #: train scenarios (112 members a device, of which a few cross in an interval) simulated in
-#: 0.17–0.18 s with a capacity of 8 against 0.20–0.21 s with 14: hence the capacity in whole
-#: multiples of REPEAT_MIN (:func:`repeat_capacity`), 8 for them and 256 for 2048 members.
+#: 0.17–0.18 s with a capacity of 8 against 0.20–0.21 s with 14, but the capacity rounded
+#: down to whole multiples of 8 gave a grid chunk's RK4 group at 4 substeps (224 members a
+#: device) 24 instead of 28, and that chunk simulated in 12.2–14.3 s against 10.6–12.7 s
+#: (four runs each, interleaved): not kept.
 REPEAT_FRACTION = 8
 REPEAT_MIN = 8
 #: ... in batches of at least this many members per device.  In smaller ones the repeat costs
@@ -368,9 +370,8 @@ def _batch_size(axes: tuple) -> int:
 
 def repeat_capacity(members: int) -> int:
     """Members the gathered repeat integrates in a batch of ``members`` (on one device):
-    1/REPEAT_FRACTION of them rounded down to a multiple of REPEAT_MIN, at least REPEAT_MIN,
-    at most all."""
-    return min(members, max(REPEAT_MIN, members // REPEAT_FRACTION // REPEAT_MIN * REPEAT_MIN))
+    1/REPEAT_FRACTION of them, at least REPEAT_MIN, at most all."""
+    return min(members, max(REPEAT_MIN, members // REPEAT_FRACTION))
 
 
 def _gathered(tree, axes: tuple):

@@ -312,16 +312,13 @@ def test_fine_steps_take_no_crossing_repeat(plant, road, reference):
     assert abs(float(m.rms_accel[0]) / ref["rms_accel"] - 1) < 1e-6
 
 
-def test_the_gathered_repeat_takes_whole_multiples_of_its_least_capacity():
-    """The capacity is an eighth of the batch in whole multiples of 8: a search generation's
-    group (16 designs x 7 scenarios a device) gathers 8, not 14; 2048 similar sets 256."""
-    from jaxsusp.rollout import REPEAT_FRACTION, REPEAT_MIN, repeat_capacity
+def test_a_search_generations_group_repeats_its_crossing_members_only():
+    """A search generation's group (16 designs x 7 scenarios on each of 2 host devices) is
+    large enough for the gathered repeat, which takes an eighth of it (at least 8)."""
+    from jaxsusp.rollout import REPEAT_GATHER_FROM, repeat_capacity
 
-    assert (REPEAT_FRACTION, REPEAT_MIN) == (8, 8)
-    assert [repeat_capacity(n) for n in (4, 8, 64, 112, 127, 128, 2048, 2800)] == [4, 8, 8, 8, 8, 16, 256, 344]
-    for n in range(1, 3000):
-        cap = repeat_capacity(n)
-        assert cap == n if n <= REPEAT_MIN else (cap % REPEAT_MIN == 0 and REPEAT_MIN <= cap <= max(REPEAT_MIN, n // 8))
+    assert 8 * 7 < REPEAT_GATHER_FROM <= 16 * 7  # 8 designs a device and fewer: whole-batch repeat
+    assert [repeat_capacity(n) for n in (4, 8, 64, 112, 2048, 2800)] == [4, 8, 8, 14, 256, 350]
 
 
 def test_repeating_the_crossing_members_only_equals_repeating_the_batch(plant, road, monkeypatch):
