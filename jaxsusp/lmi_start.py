@@ -95,7 +95,7 @@ def _reference(sc, lo: float, hi: float) -> tuple | None:
 
 
 def _key(sc) -> str:
-    h = hashlib.sha256(programs._source_digest().encode())  # the package's source, libraries
+    h = hashlib.sha256(programs.source_digest().encode())  # the package's source, libraries
     h.update(repr((BANDS, G0, TRACE)).encode())
     for a in (*sc.A, sc.B1, sc.B2, sc.C):
         h.update(np.ascontiguousarray(a, float).tobytes())

@@ -50,7 +50,7 @@ def cache_dir() -> Path | None:
 
 
 @functools.cache
-def _source_digest() -> str:
+def source_digest() -> str:
     """A digest of this package's source and of the libraries that trace it."""
     import equinox
     import jaxlib
@@ -102,7 +102,7 @@ def _path(tree, leaves, statics: dict, name: str) -> Path | None:
 
 def _digest_path(where: Path, tree, leaves, statics: dict, name: str) -> Path:
     key = hashlib.sha256(repr((
-        _source_digest(), name, sorted(statics.items()), str(tree), [_leaf_key(v) for v in leaves],
+        source_digest(), name, sorted(statics.items()), str(tree), [_leaf_key(v) for v in leaves],
         jax.device_count(), jax.default_backend(), bool(jax.config.jax_enable_x64),
     )).encode()).hexdigest()
     return where / f"{name}-{key[:40]}.jaxexport"

@@ -5,13 +5,25 @@ A *summary* (one dict per controller) holds, per scenario, the W_k RMS and the m
 envelope constrains, and over the set :func:`search.evaluate.set_metrics` (means, and the
 worst scenario for peaks),
 the worst saturation and certificate violation, and whether every envelope constraint holds.
+
+The baselines depend only on the scenario set, the step, the envelope and the code, so
+:func:`baseline_summaries` keeps them beside the stored programs
+(:func:`jaxsusp.programs.cache_dir`) and a later search or grid on the same set reads them
+back instead of simulating them again.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
 import numpy as np
 
+from jaxsusp import programs
 from jaxsusp.controllers import PRESETS, Passive, Skyhook, load_gains
+from jaxsusp.io import write_atomic
 from .evaluate import EvalSetup, Envelope, envelope_margins, set_metrics
 
 PER_SCENARIO = ("wk_rms_accel", "rms_accel", "rms_tyre_ratio", "saturation_fraction", "cert_violation",
@@ -61,7 +73,52 @@ def gains_summaries(K: np.ndarray, eps: np.ndarray, setup: EvalSetup) -> list[di
 
 
 def baseline_summaries(setup: EvalSetup, presets=("paper24",)) -> dict[str, dict]:
-    """Passive, skyhook and published gains (each at its own ε) on the setup's scenario set."""
+    """Passive, skyhook and published gains (each at its own ε) on the setup's scenario set,
+    read back from the cache when these baselines were simulated before (same scenarios, step,
+    envelope, presets and code).  Why: a search's baselines on its two sets took 3.8 s of the
+    demo's 31 s, the same every run; read back, the demo's search took 24.1–27.3 s wall against
+    25.5–29.2 s (2-core CPU, 2026-12-25, three interleaved pairs)."""
+    path = _stored_path(setup, presets)
+    if path is not None:
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError):  # none yet, or damaged: simulate them again
+            pass
+    out = simulate_baselines(setup, presets)
+    if path is not None:
+        try:
+            write_atomic(path, json.dumps(out))  # NaN kept as NaN, floats exactly (repr)
+        except (OSError, TypeError, ValueError):  # the cache only saves time
+            pass
+    return out
+
+
+def _stored_path(setup: EvalSetup, presets) -> Path | None:
+    """Where the baselines of ``setup`` are kept (None when the program cache is off): keyed by
+    the scenarios (roads, horizons, plants, labels), dt, the envelope, the presets' gains and
+    sectors, and the source of ``jaxsusp`` and of this package."""
+    where = programs.cache_dir()
+    if where is None:
+        return None
+    h = hashlib.sha256()
+    for part in (programs.source_digest(), _search_digest(), repr(setup.scenario_set().scenarios),
+                 repr(float(setup.dt)), repr(dataclasses.astuple(setup.envelope)),
+                 repr([(n, PRESETS[n]["eps"], load_gains(n).tolist()) for n in presets])):
+        h.update(part.encode() + b"\0")
+    return where / f"baselines-{h.hexdigest()[:40]}.json"
+
+
+def _search_digest() -> str:
+    """A digest of this package's source (the summaries are computed here)."""
+    h = hashlib.sha256()
+    root = Path(__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
+def simulate_baselines(setup: EvalSetup, presets=("paper24",)) -> dict[str, dict]:
+    """:func:`baseline_summaries`, always simulated."""
     out = {"passive": ideal_force_summary(Passive(), setup), "skyhook": ideal_force_summary(Skyhook(), setup)}
     if presets:
         K = np.stack([load_gains(n) for n in presets])

@@ -452,3 +452,50 @@ def test_worker_devices_sets_each_workers_host_devices(devices):
     assert search_pool(SearchConfig()).worker_devices == WORKER_DEVICES == 1
     with pytest.raises(InputError):
         SolvePool("local", worker_devices=0)
+
+
+def test_baselines_are_read_back_only_for_the_same_scenarios_step_and_envelope(tmp_path, monkeypatch):
+    """The second call on the same set reads the stored baselines: nothing is simulated and the
+    values are the same, to the last bit and type; another envelope or a damaged file simulates
+    them again, another step is kept apart; with the cache off nothing is read."""
+    import dataclasses
+    import json
+
+    import search.baselines as B
+    from jaxsusp import programs
+
+    store = tmp_path / "store"
+    monkeypatch.setenv(programs.ENV, str(store))
+    f = tmp_path / "short.json"
+    f.write_text(json.dumps({"name": "short", "scenarios": [
+        {"road": "paper", "duration": 0.3}, {"road": "iso-B:2@20", "duration": 0.2, "plant": {"ms": 370}}]}))
+    setup = EvalSetup(scenarios=str(f))
+    runs = []
+    real = B.simulate_baselines
+    monkeypatch.setattr(B, "simulate_baselines", lambda *a, **k: runs.append(a[0]) or real(*a, **k))
+
+    def exact(x):  # every leaf with its type: 1 and 1.0, True and 1 differ
+        if isinstance(x, dict):
+            return {k: exact(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [exact(v) for v in x]
+        return (type(x).__name__, repr(x))
+
+    first = B.baseline_summaries(setup)
+    again = B.baseline_summaries(setup)
+    assert len(runs) == 1 and exact(again) == exact(first)
+    assert set(first) == {"passive", "skyhook", "paper24"} and len(list(store.glob("baselines-*.json"))) == 1
+
+    other = dataclasses.replace(setup, envelope=Envelope(max_saturation=0.5))
+    B.baseline_summaries(other)
+    assert runs == [setup, other] and len(list(store.glob("baselines-*.json"))) == 2
+    # another step is another file (not simulated here: its programs would compile)
+    assert B._stored_path(dataclasses.replace(setup, dt=5e-4), ("paper24",)) != B._stored_path(setup, ("paper24",))
+
+    for p in store.glob("baselines-*.json"):
+        p.write_text("{not json")
+    assert exact(B.baseline_summaries(setup)) == exact(first) and len(runs) == 3
+
+    monkeypatch.setenv(programs.ENV, "off")
+    B.baseline_summaries(setup)
+    assert len(runs) == 4
