@@ -168,6 +168,20 @@ def _single(tree):
         lambda a: a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
 
 
+#: A small group (traced substep count) unrolls RK4's stages when a device integrates fewer
+#: members than this (:attr:`jaxsusp.solvers.RK4.unroll_stages`).  Measured on the 7 train
+#: scenarios, 2 host devices, each program's best of 3 beside the other's (2 cores of an AVX2
+#: AMD EPYC, 2026-12-25), unrolled against a loop, designs × substeps: 8 × 1 0.152 against
+#: 0.183 s, 8 × 3 0.193/0.216, 8 × 6 0.288/0.378, 8 × 12 0.371/0.456 (28 members a device);
+#: 16 × 1 0.234/0.240, 16 × 3 0.363/0.312, 16 × 6 0.419/0.376 (56); 32 × 1 0.333/0.280,
+#: 32 × 3 0.498/0.343, 32 × 6 0.554/0.326, 32 × 12 1.233/0.656 (112); 64 × 3 1.133/0.684,
+#: 64 × 12 2.704/1.360; 128 × 6 2.224/0.811.  The metrics agree to 2.2e-13 relative (the
+#: rounding of other fusions).  Unrolled, every stage's kernel launch is saved, which is what
+#: a tiny batch costs; on larger ones XLA's fusion of the whole step recomputes the earlier
+#: stages in every later one (see :func:`jaxsusp.solvers.rk4_step`).
+UNROLL_STAGES_BELOW = 48
+
+
 @partial(jax.jit, static_argnames=("n_steps", "dt", "static_route", "road_batched",
                                    "plant_batched", "paired", "dtype"))
 def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batched,
@@ -193,7 +207,10 @@ def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batche
 
     def run(p, K, eps, road, n_observed, substeps):  # one device's share
         if static_route == "rk4":  # a small group: see STATIC_GROUP
-            solver = RK4(substeps[0], REFINE, axes, unroll_stages=True, refine_below=REFINE_BELOW)
+            lead = ([leading(p)] if plant_batched else []) + ([leading(road)] if road_batched and not paired else [])
+            members = K.shape[0] * math.prod(lead)  # this device's
+            solver = RK4(substeps[0], REFINE, axes, unroll_stages=members < UNROLL_STAGES_BELOW,
+                         refine_below=REFINE_BELOW)
         elif static_route == "ros2":
             solver = Rosenbrock(substeps[0])
         else:

@@ -50,7 +50,7 @@ class RK4(eqx.Module):
     axes: tuple = eqx.field(static=True, default=())
     #: the repeat only while ``substeps`` < this (None: at every count)
     refine_below: int | None = eqx.field(static=True, default=None)
-    #: the four stages unrolled (see :func:`rk4_step`): for small batches, whose cost is the
+    #: the four stages unrolled (see :func:`rk4_step`): for tiny batches, whose cost is the
     #: kernels launched per step, not the arithmetic
     unroll_stages: bool = eqx.field(static=True, default=False)
 
@@ -108,11 +108,12 @@ def rk4_step(field, x, h, w0, wm, w1, unroll: bool = False, increment: bool = Fa
     component's kernel and recomputes every earlier stage in every later one (the fused code
     grew ~10× and ran 1.6–2× slower; a matrix product per stage, the previous form, cut the
     recomputation by being unfusable, but as a batched dot it cost more than the field).
-    ``unroll``: the stages unrolled, for small batches, whose cost is the kernels launched per
-    step rather than the arithmetic: a search generation (24 gain sets on the 7 scenarios of
-    ``train``) simulated in 1.65 s against 3.08 s, 48 sets in 3.7 s against 5.7 s, the same
-    metrics to the last digit (the simulator unrolls below ``STATIC_GROUP``; at 1024 sets on
-    one road the loop ran 2-3x faster).
+    ``unroll``: the stages unrolled, for tiny batches, whose cost is the kernels launched per
+    step rather than the arithmetic.  First measured on a search generation (24 gain sets on
+    the 7 scenarios of ``train``): 1.65 s against 3.08 s; since then the loop is cheaper (the
+    first and last stages outside it, below), and unrolling pays only below about 48 members a
+    device (``jaxsusp.simulate.UNROLL_STAGES_BELOW``, with the measurements): at 112 and more
+    the loop ran 1.2–2.7× faster, as it did at 1024 sets on one road.
     The arithmetic is the textbook expression's, term by term, in its order.
     ``increment``: return x⁺ − x = h/6·(k1 + 2k2 + 2k3 + k4) instead of x⁺ (for a caller that
     adds it to a compensated sum, :func:`compensated_add`).

@@ -208,17 +208,24 @@ def _bench_like(n, seed=0):
     return K0[None] * (1 + 0.1 * rng.uniform(-1, 1, (n, 1, 1))) * (1 + 0.002 * rng.standard_normal((n, 2, 6)))
 
 
-def test_small_groups_with_unrolled_stages_match_a_large_group(plant, road):
-    """A group below STATIC_GROUP (traced substeps, RK4 stages unrolled) gives its members the
-    metrics a group of STATIC_GROUP (static substeps, the stages a loop) gives them."""
-    from jaxsusp.simulate import STATIC_GROUP, solver_histogram
+@pytest.mark.parametrize("size", [3, 96])
+def test_small_groups_match_a_large_group(plant, road, size):
+    """A group below STATIC_GROUP (traced substeps; RK4's stages unrolled for 3 sets, a loop
+    for 96) gives its members the metrics a group of STATIC_GROUP (static substeps, the stages
+    a loop) gives them."""
+    import jax
 
+    from jaxsusp.schedule import bucket
+    from jaxsusp.simulate import STATIC_GROUP, UNROLL_STAGES_BELOW, solver_histogram
+
+    per_device = bucket(size, jax.local_device_count()) // jax.local_device_count()
+    assert (per_device < UNROLL_STAGES_BELOW) == (size == 3)  # both forms are taken
     K = _bench_like(STATIC_GROUP, seed=3)
     assert len(solver_histogram(plant, K, 1e-3)) == 1  # one group: the static program
     big = js.simulate_batch(plant, K, road, 1.0)
-    small = js.simulate_batch(plant, K[:3], road, 1.0)
+    small = js.simulate_batch(plant, K[:size], road, 1.0)
     for name in ("rms_accel", "wk_rms_accel", "rms_zs", "max_voltage"):
-        a, b = np.asarray(getattr(big, name))[:3], np.asarray(getattr(small, name))
+        a, b = np.asarray(getattr(big, name))[:size], np.asarray(getattr(small, name))
         assert np.all(np.isfinite(a)) and np.any(a != 0)
         np.testing.assert_allclose(b, a, rtol=1e-12, atol=0)
 
