@@ -8,17 +8,19 @@ the worst saturation and certificate violation, and whether every envelope const
 
 The baselines depend only on the scenario set, the step, the envelope and the code, so
 :func:`baseline_summaries` keeps them beside the stored programs
-(:func:`jaxsusp.programs.cache_dir`) and a later search or grid on the same set reads them
-back instead of simulating them again.
+(:func:`jaxsusp.programs.cache_dir`) and a later search on the same set reads them back
+instead of simulating them again.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from jaxsusp import programs
@@ -81,7 +83,9 @@ def baseline_summaries(setup: EvalSetup, presets=("paper24",)) -> dict[str, dict
     path = _stored_path(setup, presets)
     if path is not None:
         try:
-            return json.loads(path.read_text())
+            got = json.loads(path.read_text())
+            if isinstance(got, dict) and set(got) == {"passive", "skyhook", *presets}:
+                return got
         except (OSError, ValueError):  # none yet, or damaged: simulate them again
             pass
     out = simulate_baselines(setup, presets)
@@ -96,18 +100,21 @@ def baseline_summaries(setup: EvalSetup, presets=("paper24",)) -> dict[str, dict
 def _stored_path(setup: EvalSetup, presets) -> Path | None:
     """Where the baselines of ``setup`` are kept (None when the program cache is off): keyed by
     the scenarios (roads, horizons, plants, labels), dt, the envelope, the presets' gains and
-    sectors, and the source of ``jaxsusp`` and of this package."""
+    sectors, the source of ``jaxsusp`` and of this package, and the platform and device count
+    (the batches' sharding, hence their rounding)."""
     where = programs.cache_dir()
     if where is None:
         return None
     h = hashlib.sha256()
     for part in (programs.source_digest(), _search_digest(), repr(setup.scenario_set().scenarios),
                  repr(float(setup.dt)), repr(dataclasses.astuple(setup.envelope)),
-                 repr([(n, PRESETS[n]["eps"], load_gains(n).tolist()) for n in presets])):
+                 repr([(n, PRESETS[n]["eps"], load_gains(n).tolist()) for n in presets]),
+                 f"{jax.default_backend()} {jax.device_count()}"):
         h.update(part.encode() + b"\0")
     return where / f"baselines-{h.hexdigest()[:40]}.json"
 
 
+@functools.cache
 def _search_digest() -> str:
     """A digest of this package's source (the summaries are computed here)."""
     h = hashlib.sha256()

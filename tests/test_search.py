@@ -495,7 +495,9 @@ def test_baselines_are_read_back_only_for_the_same_scenarios_step_and_envelope(t
     for p in store.glob("baselines-*.json"):
         p.write_text("{not json")
     assert exact(B.baseline_summaries(setup)) == exact(first) and len(runs) == 3
+    B._stored_path(setup, ("paper24",)).write_text('{"passive": {}}')  # JSON, but not baselines
+    assert exact(B.baseline_summaries(setup)) == exact(first) and len(runs) == 4
 
     monkeypatch.setenv(programs.ENV, "off")
     B.baseline_summaries(setup)
-    assert len(runs) == 4
+    assert len(runs) == 5
