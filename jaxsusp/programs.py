@@ -58,8 +58,14 @@ def source_digest() -> str:
     h = hashlib.sha256()
     for v in (jax.__version__, jaxlib.__version__, equinox.__version__, np.__version__):
         h.update(v.encode() + b"\0")
-    root = Path(__file__).resolve().parent
-    for path in sorted(root.rglob("*.py")):
+    h.update(files_digest(Path(__file__).resolve().parent).encode())
+    return h.hexdigest()
+
+
+def files_digest(root: Path) -> str:
+    """A digest of the Python files under ``root``: their paths (relative) and contents."""
+    h = hashlib.sha256()
+    for path in sorted(Path(root).rglob("*.py")):
         h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
     return h.hexdigest()
 

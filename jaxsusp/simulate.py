@@ -207,8 +207,7 @@ def _run_gains(p, K, eps, road, n_steps, dt, substeps, static_route, road_batche
 
     def run(p, K, eps, road, n_observed, substeps):  # one device's share
         if static_route == "rk4":  # a small group: see STATIC_GROUP
-            lead = ([leading(p)] if plant_batched else []) + ([leading(road)] if road_batched and not paired else [])
-            members = K.shape[0] * math.prod(lead)  # this device's
+            members = K.shape[0] * math.prod(_lead(p, road, plant_batched, road_batched, paired))  # this device's
             solver = RK4(substeps[0], REFINE, axes, unroll_stages=members < UNROLL_STAGES_BELOW,
                          refine_below=REFINE_BELOW)
         elif static_route == "ros2":
@@ -346,8 +345,7 @@ def simulate_batch(
     n, observed = _horizon(p, road, duration, dt, paired)
     plant_batched, road_batched = plant_batched or paired, road_batched or paired
     sub = batch_substeps(p, K, dt, plant_batched)
-    lead = (leading(p),) if plant_batched else ()
-    lead += (leading(road),) if road_batched and not paired else ()
+    lead = _lead(p, road, plant_batched, road_batched, paired)
     route = route_of(sub, stiff)
     finite = np.all(np.isfinite(K), axis=(1, 2))
     flags = np.select([~finite, sub < 0, route == FLAGGED], [FLAG_NONFINITE, FLAG_UNSTABLE, FLAG_TOO_STIFF], 0)
@@ -367,6 +365,11 @@ def simulate_batch(
             for members, offset in c.parts:
                 field[..., members] = arr[..., offset: offset + members.size]
     return Metrics(*out)
+
+
+def _lead(p, road, plant_batched: bool, road_batched: bool, paired: bool) -> tuple:
+    """The batch axes before the gain axis: (P,) and/or (R,), or (S,) when ``paired``."""
+    return ((leading(p),) if plant_batched else ()) + ((leading(road),) if road_batched and not paired else ())
 
 
 def _horizon(p, road, duration, dt: float, paired: bool):

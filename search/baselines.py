@@ -117,11 +117,7 @@ def _stored_path(setup: EvalSetup, presets) -> Path | None:
 @functools.cache
 def _search_digest() -> str:
     """A digest of this package's source (the summaries are computed here)."""
-    h = hashlib.sha256()
-    root = Path(__file__).resolve().parent
-    for path in sorted(root.rglob("*.py")):
-        h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
-    return h.hexdigest()
+    return programs.files_digest(Path(__file__).resolve().parent)
 
 
 def simulate_baselines(setup: EvalSetup, presets=("paper24",)) -> dict[str, dict]:
