@@ -14,9 +14,9 @@ Why these settings:
 * On a CPU, one XLA device that uses every core ran this small-matrix loop about 4× slower
   than one host device per core with the batch sharded over them; the device count can only
   be chosen before JAX starts its backend.
-* Also before the backend starts, XLA is asked for 512-bit vector code on the CPU and for
-  copy insertion by region analysis (:data:`_TUNING`; a value the user put in ``XLA_FLAGS``
-  stays): faster simulation, the same bits (measurements there).
+* Also before the backend starts, XLA is asked for 512-bit vector code on the CPU, for copy
+  insertion by region analysis and to compile small loops whole (:data:`_TUNING`; a value the
+  user put in ``XLA_FLAGS`` stays): faster simulation (measurements there).
 
 And one cache: compiled XLA programs are kept on disk (JAX's persistent compilation cache,
 by default in ``$XDG_CACHE_HOME/jaxsusp/xla``, ``JAXSUSP_COMPILATION_CACHE`` elsewhere or
@@ -55,8 +55,26 @@ HOST_DEVICE_FLAG = "--xla_force_host_platform_device_count"
 #: ``--xla_cpu_opt_preset=CPU_OPT_PRESET_FAST_RUNTIME`` 1586 (the same);
 #: ``--xla_cpu_parallel_codegen_split_count=1`` loaded a stored executable in 0.66–0.73 s
 #: against 0.66–0.95 s (see :func:`jaxsusp.programs.prepare` for what a load costs).
+#: ``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1e9``: XLA:CPU runs
+#: a program as a sequence of kernels, dispatched one by one at every pass of a loop, unless a
+#: loop moves fewer bytes a pass than this threshold (the default hoisted none of ours): such a
+#: loop is compiled whole, as one kernel.  The simulator's loops are of that kind (a few
+#: hundred small elementwise kernels a sample, on 14 to 2048 members a device), and for the
+#: search's batches the dispatch was most of the time.  The sample loop is hoisted only since
+#: the gathered repeat lost its scatter (``rollout._first_true``: a scatter keeps XLA from
+#: compiling a loop whole).  Measured on 2 cores of an AVX2 AMD EPYC, 2026-12-25, against the
+#: previous version (fc7aed7), one run each unless said: ``bench_sim.py`` (road (25), RK4 at 3
+#: substeps) 2816 against 1410 design-sims/s at 256 sets, 2018 against 1879 at 4096; a
+#: search generation's 24 sets on the 7 train scenarios 0.08–0.12 s against 0.16–0.17 s (best
+#: of 15, several processes); the demo's search 14.2–16.0 s against 17.7–20.8 s (three
+#: interleaved pairs); ``jaxsusp grid`` 40 × 40 34.1 and 41.5 s against 42.5 and 43.4 s; the
+#: batched LMI designs within the noise (two pairs).  The metrics agree to rounding (3.4e-14
+#: on the search's designs, 4.2e-11 on the grid's) but for members whose runs are chaotic
+#: (saturated and lifting the tyre, on the stiff path), which moved by up to 2 %; on five of
+#: those the two versions were as far apart as each was from a Radau reference (up to 5 %).
 _TUNING = {"--xla_cpu_prefer_vector_width": "512",
-           "--xla_cpu_copy_insertion_use_region_analysis": "true"}
+           "--xla_cpu_copy_insertion_use_region_analysis": "true",
+           "--xla_backend_extra_options": "xla_cpu_small_while_loop_byte_threshold=1000000000"}
 #: Values of ``JAXSUSP_COMPILATION_CACHE`` (or of ``compilation_cache``) that turn the cache off.
 _OFF = ("", "0", "off", "none", "false", "no")
 #: Programs that compile faster than this [s] are not written.  JAX's default is 1 s; 0 keeps

@@ -271,12 +271,12 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
 
                 def few():
                     *ins, flat_c = _gathered((x0, w0, row, inputs, c), axes)
-                    idx = jnp.nonzero(flat_c, size=cap, fill_value=0)[0]
+                    idx = _first_true(flat_c, cap)
                     fine = jax.vmap(lambda x0, w0, row, inp: advance(x0, w0, t0, row, refine * substeps,
                                                                      _field_of(*inp)))(
                         *jax.tree_util.tree_map(lambda a: a[idx], ins))
                     # this member's row among the gathered: how many crossed before it
-                    # (nonzero lists them in order), not a search of idx per member
+                    # (_first_true lists them in order), not a search of idx per member
                     pos = jnp.cumsum(flat_c)[_member_index(axes)] - 1
                     return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a[pos], b), fine, (x, w))
 
@@ -372,6 +372,16 @@ def repeat_capacity(members: int) -> int:
     """Members the gathered repeat integrates in a batch of ``members`` (on one device):
     1/REPEAT_FRACTION of them, at least REPEAT_MIN, at most all."""
     return min(members, max(REPEAT_MIN, members // REPEAT_FRACTION))
+
+
+def _first_true(flags, size: int):
+    """The indices of the first ``size`` true entries of ``flags`` ``(M,)`` in order, 0 past
+    the last: ``jnp.nonzero(flags, size=size, fill_value=0)[0]``, found by a binary search of
+    the running count instead.  Why: nonzero scatters, and a scatter in the loop keeps XLA:CPU
+    from compiling the whole sample loop as one kernel (see :mod:`jaxsusp.config`)."""
+    count = jnp.cumsum(flags.astype(jnp.int32))
+    idx = jnp.searchsorted(count, jnp.arange(1, size + 1, dtype=count.dtype), side="left", method="scan")
+    return jnp.where(idx < flags.shape[0], idx, 0)
 
 
 def _gathered(tree, axes: tuple):

@@ -81,19 +81,25 @@ def test_the_default_cache_follows_xdg_cache_home(monkeypatch, tmp_path):
     assert default_cache_dir().startswith(os.path.expanduser("~"))
 
 
+_HOIST = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
+
+
 @pytest.mark.parametrize("given, want", [("", ["--xla_cpu_prefer_vector_width=512",
-                                               "--xla_cpu_copy_insertion_use_region_analysis=true"]),
+                                               "--xla_cpu_copy_insertion_use_region_analysis=true", _HOIST]),
                                          ("--xla_cpu_prefer_vector_width=256 "
-                                          "--xla_cpu_copy_insertion_use_region_analysis=false",
+                                          "--xla_cpu_copy_insertion_use_region_analysis=false "
+                                          "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0",
                                           ["--xla_cpu_prefer_vector_width=256",
-                                           "--xla_cpu_copy_insertion_use_region_analysis=false"])])
+                                           "--xla_cpu_copy_insertion_use_region_analysis=false",
+                                           "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"])])
 def test_the_tuning_flags_are_added_unless_the_user_set_them(given, want):
-    """configure() asks XLA for 512-bit CPU code and region-analysis copy insertion, and keeps
-    the values the user gave."""
+    """configure() asks XLA for 512-bit CPU code, region-analysis copy insertion and small
+    loops compiled whole, and keeps the values the user gave."""
     env = {**os.environ, "XLA_FLAGS": given, "JAXSUSP_COMPILATION_CACHE": "off"}
     out = subprocess.run([sys.executable, "-c", "import jaxsusp as js; print(js.configure()['xla_flags'])"],
                          capture_output=True, text=True, env=env, cwd=_ROOT, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     flags = out.stdout.split()
-    assert [f for f in flags if f.startswith(("--xla_cpu_prefer_vector_width", "--xla_cpu_copy_insertion"))] == want
+    assert [f for f in flags if f.startswith(("--xla_cpu_prefer_vector_width", "--xla_cpu_copy_insertion",
+                                              "--xla_backend_extra_options"))] == want
     assert any(f.startswith("--xla_force_host_platform_device_count=") for f in flags)

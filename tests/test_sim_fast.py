@@ -397,3 +397,40 @@ def test_ros2_flags_a_run_its_step_does_not_resolve():
             assert m.max_voltage[1] == pytest.approx(float(ref.max_voltage), rel=1e-3)
             assert m.saturation_fraction[1] == float(ref.saturation_fraction)
     assert int(run(Rosenbrock(ROSENBROCK_SUBSTEPS, voltage_tol=None), 0).flags) == 0
+
+
+@pytest.mark.parametrize("members, size, p", [(112, 14, 0.05), (112, 14, 0.6), (7, 8, 0.3), (2048, 256, 0.02),
+                                              (2048, 256, 0.95), (64, 8, 0.0), (64, 8, 1.0)])
+def test_first_true_lists_what_nonzero_lists(members, size, p):
+    """The gathered repeat's member list (a binary search of the running count) is
+    jnp.nonzero's, fill included, on random flags of every density."""
+    from jaxsusp.rollout import _first_true
+
+    rng = np.random.default_rng(members + size)
+    for _ in range(10):
+        flags = jnp.asarray(rng.random(members) < p)
+        want = jnp.nonzero(flags, size=size, fill_value=0)[0]
+        np.testing.assert_array_equal(np.asarray(jax.jit(_first_true, static_argnums=1)(flags, size)),
+                                      np.asarray(want))
+
+
+def test_a_loop_with_the_gathered_repeat_list_compiles_whole():
+    """With configure()'s loop threshold, a scan whose body lists members by _first_true is
+    compiled as one kernel (XLA:CPU marks it xla_cpu_small_call); nonzero's scatter would
+    keep it a loop of kernels.  Checked where jaxlib has the option (0.7 to 0.11)."""
+    import jaxlib
+
+    from jaxsusp.rollout import _first_true
+
+    version = tuple(int(v) for v in jaxlib.__version__.split(".")[:2])
+    if jax.default_backend() != "cpu" or not (0, 7) <= version < (0, 12):
+        pytest.skip("the hoisting option is jaxlib 0.7-0.11's, on a CPU")
+
+    def run(x):
+        def body(c, _):
+            idx = _first_true(c > 0.5, 4)
+            return c * 0.999 + 1e-3 * jnp.sum(c[idx]), None
+        return jax.lax.scan(body, x, None, length=100)[0]
+
+    text = jax.jit(run).lower(jnp.linspace(0.0, 1.0, 16)).compile().as_text()
+    assert "xla_cpu_small_call" in text
