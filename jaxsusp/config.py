@@ -63,15 +63,16 @@ HOST_DEVICE_FLAG = "--xla_force_host_platform_device_count"
 #: search's batches the dispatch was most of the time.  The sample loop is hoisted only since
 #: the gathered repeat lost its scatter (``rollout._first_true``: a scatter keeps XLA from
 #: compiling a loop whole).  Measured on 2 cores of an AVX2 AMD EPYC, 2026-12-25, against the
-#: previous version (fc7aed7), one run each unless said: ``bench_sim.py`` (road (25), RK4 at 3
-#: substeps) 2816 against 1410 design-sims/s at 256 sets, 2018 against 1879 at 4096; a
-#: search generation's 24 sets on the 7 train scenarios 0.08–0.12 s against 0.16–0.17 s (best
-#: of 15, several processes); the demo's search 14.2–16.0 s against 17.7–20.8 s (three
-#: interleaved pairs); ``jaxsusp grid`` 40 × 40 34.1 and 41.5 s against 42.5 and 43.4 s; the
-#: batched LMI designs within the noise (two pairs).  The metrics agree to rounding (3.4e-14
-#: on the search's designs, 4.2e-11 on the grid's) but for members whose runs are chaotic
-#: (saturated and lifting the tyre, on the stiff path), which moved by up to 2 %; on five of
-#: those the two versions were as far apart as each was from a Radau reference (up to 5 %).
+#: previous version (fc7aed7), interleaved: ``bench_sim.py`` (road (25), RK4 at 3 substeps)
+#: 2816, 1715 and 1705 against 1410, 1394 and 1345 design-sims/s at 256 sets, 2018, 1727 and
+#: 1843 against 1879, 1747 and 1560 at 4096; a search generation's 24 sets on the 7 train
+#: scenarios 0.081–0.142 s against 0.164–0.29 s (the best of 5 or 15 calls, in 10 and 9
+#: processes); the demo's search 13.9–16.0 s against 16.1–20.8 s (5 runs and 6); ``jaxsusp
+#: grid`` 40 × 40 34.1, 41.5 and 42.2 s against 42.5, 43.4, 46.4 and 53.8 s; the batched LMI
+#: designs within the noise (three pairs).  The metrics agree to rounding (3.4e-14 on the
+#: search's designs, 4.2e-11 on the grid's) but for members whose runs are chaotic (saturated
+#: and lifting the tyre, on the stiff path), which moved by up to 2.3 %; on five of those the
+#: two versions were as far apart as each was from a Radau reference (up to 5 %).
 _TUNING = {"--xla_cpu_prefer_vector_width": "512",
            "--xla_cpu_copy_insertion_use_region_analysis": "true",
            "--xla_backend_extra_options": "xla_cpu_small_while_loop_byte_threshold=1000000000"}
