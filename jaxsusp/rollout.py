@@ -271,13 +271,13 @@ def _fixed_step_scan(sample, road, solver, observer, n_steps, dt, record, block,
 
                 def few():
                     *ins, flat_c = _gathered((x0, w0, row, inputs, c), axes)
-                    idx = _first_true(flat_c, cap)
+                    idx, count = _first_true(flat_c, cap)
                     fine = jax.vmap(lambda x0, w0, row, inp: advance(x0, w0, t0, row, refine * substeps,
                                                                      _field_of(*inp)))(
                         *jax.tree_util.tree_map(lambda a: a[idx], ins))
                     # this member's row among the gathered: how many crossed before it
                     # (_first_true lists them in order), not a search of idx per member
-                    pos = jnp.cumsum(flat_c)[_member_index(axes)] - 1
+                    pos = count[_member_index(axes)] - 1
                     return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a[pos], b), fine, (x, w))
 
                 n_crossed = jax.lax.psum(c.astype(jnp.int32), axes)
@@ -375,13 +375,14 @@ def repeat_capacity(members: int) -> int:
 
 
 def _first_true(flags, size: int):
-    """The indices of the first ``size`` true entries of ``flags`` ``(M,)`` in order, 0 past
-    the last: ``jnp.nonzero(flags, size=size, fill_value=0)[0]``, found by a binary search of
-    the running count instead.  Why: nonzero scatters, and a scatter in the loop keeps XLA:CPU
-    from compiling the whole sample loop as one kernel (see :mod:`jaxsusp.config`)."""
+    """(the indices of the first ``size`` true entries of ``flags`` ``(M,)`` in order, 0 past
+    the last, and the running count of true entries ``(M,)``).  The indices are
+    ``jnp.nonzero(flags, size=size, fill_value=0)[0]``, found by a binary search of the count
+    instead.  Why: nonzero scatters, and a scatter in the loop keeps XLA:CPU from compiling
+    the whole sample loop as one kernel (see :mod:`jaxsusp.config`)."""
     count = jnp.cumsum(flags.astype(jnp.int32))
     idx = jnp.searchsorted(count, jnp.arange(1, size + 1, dtype=count.dtype), side="left", method="scan")
-    return jnp.where(idx < flags.shape[0], idx, 0)
+    return jnp.where(idx < flags.shape[0], idx, 0), count
 
 
 def _gathered(tree, axes: tuple):

@@ -410,8 +410,9 @@ def test_first_true_lists_what_nonzero_lists(members, size, p):
     for _ in range(10):
         flags = jnp.asarray(rng.random(members) < p)
         want = jnp.nonzero(flags, size=size, fill_value=0)[0]
-        np.testing.assert_array_equal(np.asarray(jax.jit(_first_true, static_argnums=1)(flags, size)),
-                                      np.asarray(want))
+        idx, count = jax.jit(_first_true, static_argnums=1)(flags, size)
+        np.testing.assert_array_equal(np.asarray(idx), np.asarray(want))
+        np.testing.assert_array_equal(np.asarray(count), np.cumsum(np.asarray(flags)))
 
 
 def test_a_loop_with_the_gathered_repeat_list_compiles_whole():
@@ -428,7 +429,7 @@ def test_a_loop_with_the_gathered_repeat_list_compiles_whole():
 
     def run(x):
         def body(c, _):
-            idx = _first_true(c > 0.5, 4)
+            idx, _ = _first_true(c > 0.5, 4)
             return c * 0.999 + 1e-3 * jnp.sum(c[idx]), None
         return jax.lax.scan(body, x, None, length=100)[0]
 
